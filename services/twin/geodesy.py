@@ -1,0 +1,85 @@
+"""Local North-East frames for one vessel (DESIGN 3.1).
+
+Each vessel gets a local North-East-Down frame tangent to the WGS-84 ellipsoid at its
+origin (its first fix, or a configured point). The default path is pymap3d's exact
+``geodetic2ned``/``ned2geodetic``; the paper's flat-earth eqs 27-28 are kept as an option
+for parity with the authors' code.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pymap3d
+
+WGS84_A_M = 6378137.0
+WGS84_E2 = 6.69437999014e-3  # first eccentricity squared
+
+
+def meridian_radius_m(lat0_deg: float) -> float:
+    """R_M = a (1 - e^2) / (1 - e^2 sin^2 mu0)^(3/2); the paper's seed text misprints it."""
+    s = np.sin(np.radians(lat0_deg))
+    return WGS84_A_M * (1.0 - WGS84_E2) / (1.0 - WGS84_E2 * s * s) ** 1.5
+
+
+def prime_vertical_radius_m(lat0_deg: float) -> float:
+    """R_N = a / sqrt(1 - e^2 sin^2 mu0)."""
+    s = np.sin(np.radians(lat0_deg))
+    return WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * s * s)
+
+
+@dataclass(frozen=True, slots=True)
+class NedOrigin:
+    """A tangent-plane origin; positions are (north_m, east_m) on the ellipsoid at ``h0_m``.
+
+    ``flat_earth=True`` selects the paper's eqs 27-28 (linear in latitude and longitude,
+    good to a few metres over a few km) instead of the exact WGS-84 transformation.
+    """
+
+    lat0_deg: float
+    lon0_deg: float
+    h0_m: float = 0.0
+    flat_earth: bool = False
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.lat0_deg) and abs(self.lat0_deg) < 90.0):
+            raise ValueError(f"origin latitude must be finite and within (-90, 90): {self.lat0_deg}")
+        if not (np.isfinite(self.lon0_deg) and abs(self.lon0_deg) <= 180.0):
+            raise ValueError(f"origin longitude must be finite and within [-180, 180]: {self.lon0_deg}")
+        if not np.isfinite(self.h0_m):
+            raise ValueError(f"origin height must be finite: {self.h0_m}")
+
+    def to_ne(self, lat_deg, lon_deg):
+        """Geodetic (at the origin's height) -> (north_m, east_m). Scalars or arrays."""
+        if self.flat_earth:
+            return self._flat_to_ne(lat_deg, lon_deg)
+        n, e, _ = pymap3d.geodetic2ned(lat_deg, lon_deg, self.h0_m, self.lat0_deg, self.lon0_deg, self.h0_m)
+        return n, e
+
+    def to_geodetic(self, north_m, east_m):
+        """(north_m, east_m) -> (lat_deg, lon_deg) of the point at the origin's height."""
+        if self.flat_earth:
+            return self._flat_to_geodetic(north_m, east_m)
+        # The tangent plane leaves the ellipsoid as the distance grows (about 196 m down at
+        # 50 km), so find the depth d along the origin's down axis at which the point lies on
+        # the ellipsoid again. Moving along that axis keeps (N, E) exact; h changes ~1:1 with d.
+        d = (np.square(north_m) + np.square(east_m)) / (2.0 * WGS84_A_M)
+        for _ in range(4):
+            lat, lon, h = pymap3d.ned2geodetic(north_m, east_m, d, self.lat0_deg, self.lon0_deg, self.h0_m)
+            d = d + (h - self.h0_m)
+        return lat, lon
+
+    def _flat_to_ne(self, lat_deg, lon_deg):
+        # eqs 27-28: dN = dmu R_M, dE = dl R_N cos(mu0), with the corrected meridian radius.
+        r_m = meridian_radius_m(self.lat0_deg) + self.h0_m
+        r_n = prime_vertical_radius_m(self.lat0_deg) + self.h0_m
+        d_lon = (np.asarray(lon_deg) - self.lon0_deg + 180.0) % 360.0 - 180.0
+        n = np.radians(np.asarray(lat_deg) - self.lat0_deg) * r_m
+        e = np.radians(d_lon) * r_n * np.cos(np.radians(self.lat0_deg))
+        return n, e
+
+    def _flat_to_geodetic(self, north_m, east_m):
+        r_m = meridian_radius_m(self.lat0_deg) + self.h0_m
+        r_n = prime_vertical_radius_m(self.lat0_deg) + self.h0_m
+        lat = self.lat0_deg + np.degrees(np.asarray(north_m) / r_m)
+        lon = self.lon0_deg + np.degrees(np.asarray(east_m) / (r_n * np.cos(np.radians(self.lat0_deg))))
+        return lat, (lon + 180.0) % 360.0 - 180.0

@@ -1,0 +1,179 @@
+"""One vessel's digital twin: feed it GNSS fixes, get the fault estimate (DESIGN 3).
+
+The facade validates each fix at the edge (a bad one raises ``FixRejected`` with a counted
+reason and never reaches the filter), places it in the vessel's local North-East frame,
+derives the inputs from GNSS when none are given, and steps an ``AekfBank`` slot.
+"""
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from services.twin.aekf import AekfBank, AekfConfig
+from services.twin.geodesy import NedOrigin
+from services.twin.inputs import GnssInputEstimator, InputConfig
+from services.twin.models import MODELS
+
+Status = Literal["warming_up", "ok", "no_excitation", "reset"]
+
+MAX_SOG_MPS = 30.0
+
+# The kinematic model at GNSS rates: R from receiver noise (1 m, 0.05 m/s, 1 deg), Q small,
+# lambda 0.985 (DESIGN 3.3b), no online adaptation (it lets R grow without bound); a direction
+# is excited when it would hold theta to a 1-sigma of about 0.25 (level 1 / (2 * 0.25^2)).
+KINEMATIC_GNSS_TUNING = AekfConfig(
+    q0=(1e-2, 1e-2, 1e-4, 1e-4),
+    r0=(1.0, 1.0, 0.05**2, math.radians(1.0) ** 2),
+    lam=0.985,
+    adapt=1.0,
+    excitation_min=8.0,
+)
+
+
+def _all_finite(values) -> bool:
+    try:
+        return all(math.isfinite(v) for v in values)
+    except TypeError:  # not a number at all
+        return False
+
+
+class FixRejected(ValueError):
+    """A fix that never reached the filter; ``reason`` is the counted key."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+@dataclass(frozen=True, slots=True)
+class TwinConfig:
+    model: str = "kinematic"
+    aekf: AekfConfig = KINEMATIC_GNSS_TUNING
+    inputs: InputConfig = InputConfig()
+    origin: NedOrigin | None = None  # None: the first fix
+    flat_earth: bool = False  # the paper's eqs 27-28 instead of WGS-84 (with origin=None)
+    warmup_fixes: int = 3  # fixes after a (re)start before the estimate counts
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"unknown model {self.model!r}; known: {', '.join(MODELS)}")
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    t_s: float
+    model: str
+    status: Status
+    state: dict[str, float]
+    theta: dict[str, float]
+    theta_std: dict[str, float]
+    excitation: dict[str, float]  # smoothed information level per theta direction
+    excited: dict[str, bool]  # whether this fix let the direction be seen at all
+    inputs: dict[str, float]
+    low_speed: bool  # below the COG speed floor: course held
+
+
+@dataclass
+class Twin:
+    """A single vessel's twin. ``rejections`` counts refused fixes by reason."""
+
+    config: TwinConfig = field(default_factory=TwinConfig)
+    rejections: Counter = field(default_factory=Counter)
+    resets: int = 0
+
+    def __post_init__(self) -> None:
+        self.model = MODELS[self.config.model]()
+        self._bank = AekfBank(self.model, self.config.aekf, capacity=1)
+        self._inputs = GnssInputEstimator(self.config.inputs)
+        self._origin = self.config.origin
+        self._slot: int | None = None
+        self._t_last: float | None = None
+        self._fixes_since_start = 0
+
+    @property
+    def origin(self) -> NedOrigin | None:
+        return self._origin
+
+    def feed(
+        self,
+        t_s: float,
+        lat_deg: float,
+        lon_deg: float,
+        sog_mps: float,
+        cog_deg: float,
+        inputs: tuple[float, ...] | None = None,
+    ) -> Estimate:
+        """Add a fix (receiver time, WGS-84 position, speed and course over ground). ``inputs``
+        overrides the GNSS-derived ones (the model's input_names, e.g. known a and r)."""
+        try:
+            self._validate(t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs)
+        except FixRejected as rejected:
+            self.rejections[rejected.reason] += 1
+            raise
+        if self._origin is None:
+            self._origin = NedOrigin(lat_deg, lon_deg, flat_earth=self.config.flat_earth)
+        north, east = self._origin.to_ne(lat_deg, lon_deg)
+        derived = self._inputs.update(t_s, sog_mps, math.radians(cog_deg))
+        u = np.asarray(inputs if inputs is not None else (derived.a_mps2, derived.r_radps), dtype=float)
+        y = np.array([float(north), float(east), sog_mps, derived.course_rad])
+
+        status: Status = "warming_up"
+        excited = np.zeros(self._bank.p, dtype=bool)
+        if self._slot is None:
+            self._slot = self._bank.add(y)
+            self._fixes_since_start = 1
+        elif derived.restarted:
+            self._bank.restart_state(self._slot, y)
+            self._fixes_since_start = 1
+        else:
+            result = self._bank.step([self._slot], y[None, :], u[None, :], np.array([t_s - self._t_last]))
+            self._fixes_since_start += 1
+            excited = result.excited[0]
+            if result.reset[0]:
+                self.resets += 1
+                self._fixes_since_start = 1
+                status = "reset"
+            elif self._fixes_since_start >= self.config.warmup_fixes:
+                status = "no_excitation" if result.frozen[0] or derived.low_speed else "ok"
+        self._t_last = t_s
+        return self._estimate(t_s, status, excited, u, derived.low_speed)
+
+    def _validate(self, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs) -> None:
+        values = (t_s, lat_deg, lon_deg, sog_mps, cog_deg)
+        if not _all_finite(values):
+            raise FixRejected("non_finite", f"fix values must be finite numbers, got {values}")
+        if abs(lat_deg) > 90.0:
+            raise FixRejected("lat_out_of_range", f"|lat| > 90: {lat_deg}")
+        if abs(lon_deg) > 180.0:
+            raise FixRejected("lon_out_of_range", f"|lon| > 180: {lon_deg}")
+        if not 0.0 <= sog_mps <= MAX_SOG_MPS:
+            raise FixRejected("sog_out_of_range", f"SOG must be in [0, {MAX_SOG_MPS}] m/s: {sog_mps}")
+        if not 0.0 <= cog_deg <= 360.0:
+            raise FixRejected("cog_out_of_range", f"COG must be in [0, 360] deg: {cog_deg}")
+        if inputs is not None:
+            if len(inputs) != len(self.model.input_names) or not _all_finite(inputs):
+                raise FixRejected("bad_inputs", f"need finite {self.model.input_names}, got {inputs}")
+        if self._t_last is not None:
+            if t_s == self._t_last:
+                raise FixRejected("repeated_timestamp", f"t_s {t_s} repeats the last fix")
+            if t_s < self._t_last:
+                raise FixRejected("out_of_order", f"t_s {t_s} is older than the last fix {self._t_last}")
+
+    def _estimate(self, t_s, status, excited, u, low_speed) -> Estimate:
+        bank, slot, m = self._bank, self._slot, self.model
+        names = m.theta_names
+        return Estimate(
+            t_s=t_s,
+            model=m.name,
+            status=status,
+            state=dict(zip(m.state_names, bank.x[slot].tolist())),
+            theta=dict(zip(names, bank.theta[slot].tolist())),
+            theta_std=dict(zip(names, bank.theta_std(slot)[0].tolist())),
+            excitation=dict(zip(names, bank.excitation[slot].tolist())),
+            excited=dict(zip(names, (bool(e) for e in excited))),
+            inputs=dict(zip(m.input_names, u.tolist())),
+            low_speed=low_speed,
+        )

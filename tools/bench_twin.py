@@ -1,0 +1,78 @@
+"""AEKF throughput: vessel-steps per second, batched over V vessels and for one vessel.
+
+    python tools/bench_twin.py --json [--sizes 1,100,10000] [--seconds 2]
+
+Prints a JSON list, one object per model: batched_steps_per_s per fleet size (one bank stepping
+all V vessels each call), single_vessel_steps_per_s (a bank of one, the per-vessel fallback) and
+twin_fixes_per_s (the per-vessel Twin facade: validation, geodesy, GNSS inputs and the filter).
+"""
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+from services.twin.aekf import AekfBank
+from services.twin.models import MODELS
+from services.twin.twin import Twin, TwinConfig
+
+
+def _rate(run_once, units_per_call: int, seconds: float) -> float:
+    """Calls run_once until `seconds` have passed (at least 3 calls); units per second."""
+    run_once()  # warm-up
+    calls, start = 0, time.perf_counter()
+    while calls < 3 or time.perf_counter() - start < seconds:
+        run_once()
+        calls += 1
+    return units_per_call * calls / (time.perf_counter() - start)
+
+
+def bench_bank(model_name: str, vessels: int, seconds: float) -> float:
+    rng = np.random.default_rng(0)
+    model = MODELS[model_name]()
+    bank = AekfBank(model, TwinConfig(model=model_name).aekf, capacity=vessels)
+    m, p = model.n_measured, len(model.theta_names)
+    slots = np.array([bank.add(rng.normal(size=m)) for _ in range(vessels)])
+    y = rng.normal(size=(vessels, m))
+    u = rng.normal(size=(vessels, p))
+    dt = np.full(vessels, 0.2)
+    return _rate(lambda: bank.step(slots, y, u, dt), vessels, seconds)
+
+
+def bench_twin(model_name: str, seconds: float) -> float:
+    twin = Twin(TwinConfig(model=model_name))
+    state = {"t": 0.0}
+
+    def feed():
+        t = state["t"] = state["t"] + 0.2
+        twin.feed(t, 63.43 + 1e-6 * t, 10.40 + 2e-6 * t, 1.5, (10.0 * t) % 360.0)
+
+    return _rate(feed, 1, seconds)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print JSON (the only output format)")
+    parser.add_argument("--sizes", default="1,100,10000", help="fleet sizes, comma-separated")
+    parser.add_argument("--seconds", type=float, default=2.0, help="time per figure, s")
+    args = parser.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",")]
+    results = []
+    for name in MODELS:
+        results.append(
+            {
+                "model": name,
+                "batched_steps_per_s": {str(v): round(bench_bank(name, v, args.seconds)) for v in sizes},
+                "single_vessel_steps_per_s": round(bench_bank(name, 1, args.seconds)),
+                "twin_fixes_per_s": round(bench_twin(name, args.seconds)),
+                "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}, numpy {np.__version__}",
+            }
+        )
+    print(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
