@@ -3,8 +3,9 @@
     python tools/bench_twin.py --json [--sizes 1,100,10000] [--seconds 2]
 
 Prints a JSON list, one object per model: batched_steps_per_s per fleet size (one bank stepping
-all V vessels each call), single_vessel_steps_per_s (a bank of one, the per-vessel fallback) and
-twin_fixes_per_s (the per-vessel Twin facade: validation, geodesy, GNSS inputs and the filter).
+all V vessels each call), single_vessel_steps_per_s (the per-vessel fallback: 100 vessels in
+one bank, stepped one call each) and twin_fixes_per_s (the per-vessel Twin facade: validation,
+geodesy, GNSS inputs and the filter).
 """
 
 import argparse
@@ -30,7 +31,7 @@ def _rate(run_once, units_per_call: int, seconds: float) -> float:
     return units_per_call * calls / (time.perf_counter() - start)
 
 
-def bench_bank(model_name: str, vessels: int, seconds: float) -> float:
+def bench_bank(model_name: str, vessels: int, seconds: float, one_at_a_time: bool = False) -> float:
     rng = np.random.default_rng(0)
     model = MODELS[model_name]()
     bank = AekfBank(model, TwinConfig(model=model_name).aekf, capacity=vessels)
@@ -39,7 +40,14 @@ def bench_bank(model_name: str, vessels: int, seconds: float) -> float:
     y = rng.normal(size=(vessels, m))
     u = rng.normal(size=(vessels, p))
     dt = np.full(vessels, 0.2)
-    return _rate(lambda: bank.step(slots, y, u, dt), vessels, seconds)
+    if not one_at_a_time:
+        return _rate(lambda: bank.step(slots, y, u, dt), vessels, seconds)
+
+    def each():
+        for i in range(vessels):
+            bank.step(slots[i : i + 1], y[i : i + 1], u[i : i + 1], dt[i : i + 1])
+
+    return _rate(each, vessels, seconds)
 
 
 def bench_twin(model_name: str, seconds: float) -> float:
@@ -66,7 +74,7 @@ def main() -> None:
             {
                 "model": name,
                 "batched_steps_per_s": {str(v): round(bench_bank(name, v, args.seconds)) for v in sizes},
-                "single_vessel_steps_per_s": round(bench_bank(name, 1, args.seconds)),
+                "single_vessel_steps_per_s": round(bench_bank(name, 100, args.seconds, one_at_a_time=True)),
                 "twin_fixes_per_s": round(bench_twin(name, args.seconds)),
                 "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}, numpy {np.__version__}",
             }

@@ -14,7 +14,7 @@ import numpy as np
 
 from services.twin.aekf import AekfBank, AekfConfig
 from services.twin.geodesy import NedOrigin
-from services.twin.inputs import GnssInputEstimator, InputConfig
+from services.twin.inputs import GnssInputEstimator, InputConfig, saturate
 from services.twin.models import MODELS
 
 Status = Literal["warming_up", "ok", "no_excitation", "reset"]
@@ -117,7 +117,11 @@ class Twin:
             self._origin = NedOrigin(lat_deg, lon_deg, flat_earth=self.config.flat_earth)
         north, east = self._origin.to_ne(lat_deg, lon_deg)
         derived = self._inputs.update(t_s, sog_mps, math.radians(cog_deg))
-        u = np.asarray(inputs if inputs is not None else (derived.a_mps2, derived.r_radps), dtype=float)
+        if inputs is None:
+            u = np.array([derived.a_mps2, derived.r_radps])
+        else:  # supplied inputs are saturated like derived ones (eqs 7-8)
+            cfg = self.config.inputs
+            u = saturate(np.asarray(inputs, dtype=float), np.array([cfg.a_max_mps2, cfg.r_max_radps]))
         y = np.array([float(north), float(east), sog_mps, derived.course_rad])
 
         status: Status = "warming_up"
