@@ -15,7 +15,9 @@ import numpy as np
 
 def wrap_pi(angle_rad):
     """Wrap into (-pi, pi]."""
-    return np.pi - np.mod(np.pi - angle_rad, 2.0 * np.pi)
+    wrapped = np.pi - np.mod(np.pi - angle_rad, 2.0 * np.pi)
+    # np.mod of a tiny negative number rounds up to exactly 2 pi, which would give -pi
+    return np.where(wrapped <= -np.pi, np.pi, wrapped)
 
 
 def unwrap_next_rad(previous_rad, angle_rad):
@@ -57,6 +59,8 @@ class InputConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be finite and > 0, got {value}")
+        if not (math.isfinite(self.min_speed_mps) and self.min_speed_mps >= 0.0):
+            raise ValueError(f"min_speed_mps must be finite and >= 0, got {self.min_speed_mps}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,6 +83,7 @@ class GnssInputEstimator:
         self._course: list[float] = []  # unwrapped course, rad
         self._a = 0.0
         self._r = 0.0
+        self._course_held = False  # the course history comes from a low-speed (meaningless) COG
 
     def update(self, t_s: float, sog_mps: float, cog_rad: float) -> GnssInputs:
         """Add a fix. Raises ValueError on non-finite values or a time not after the last fix."""
@@ -95,8 +100,12 @@ class GnssInputEstimator:
             course = float(wrap_pi(cog_rad))
         elif low_speed:
             course = self._course[-1]
+        elif self._course_held:  # moving off: the held course was never real, so differencing
+            course = float(wrap_pi(cog_rad))  # against it would invent a turn; restart from here
+            self._course = [course] * len(self._course)
         else:
             course = float(unwrap_next_rad(self._course[-1], cog_rad))
+        self._course_held = low_speed
         self._t = (self._t + [t_s])[-3:]
         self._speed = (self._speed + [sog_mps])[-3:]
         self._course = (self._course + [course])[-3:]
