@@ -115,9 +115,10 @@ class AekfBank:
     """The AEKF of many vessels. Vessels live in slots; ``add``/``remove``/``reset`` touch one
     slot only, so a vessel can join, leave or restart without disturbing the others.
 
-    Each slot is one row of a buffer holding all of that vessel's filter arrays, so a step
-    gathers and scatters its vessels once; ``x``, ``P``, ``theta``, ``J``, ``Ups``, ``Q``,
-    ``R`` and ``excitation`` are views into it, shaped (capacity, ...).
+    Each slot is one row of a buffer holding all of that vessel's filter arrays and its hull
+    (model parameters), so a step gathers and scatters its vessels once; ``x``, ``P``,
+    ``theta``, ``J``, ``Ups``, ``Q``, ``R``, ``excitation`` and ``hull`` are views into it,
+    shaped (capacity, ...).
     """
 
     def __init__(self, model: Model, config: AekfConfig = AekfConfig(), capacity: int = 8) -> None:
@@ -128,6 +129,7 @@ class AekfBank:
         layout = {
             "x": (n,), "P": (n, n), "theta": (p,), "J": (p, p),
             "Ups": (n, p), "Q": (n, n), "R": (m, m), "excitation": (p,),
+            "hull": (len(model.param_names),),
         }  # fmt: skip
         sizes = [int(np.prod(shape)) for shape in layout.values()]
         starts = np.cumsum([0] + sizes)
@@ -147,8 +149,9 @@ class AekfBank:
             setattr(target, name, block[:, columns].reshape((rows, *shape)))
 
     # --- slots -------------------------------------------------------------------------
-    def add(self, y0: np.ndarray, theta0: np.ndarray | None = None) -> int:
-        """Start a vessel at its first measurement (xhat0 = y0 on the measured states)."""
+    def add(self, y0: np.ndarray, theta0: np.ndarray | None = None, hull: np.ndarray | None = None) -> int:
+        """Start a vessel at its first measurement (xhat0 = y0 on the measured states), with its
+        own model parameters (``hull``, the model's defaults when None)."""
         free = np.flatnonzero(~self.active)
         if len(free) == 0:
             self._buf = np.concatenate([self._buf, np.zeros_like(self._buf)])
@@ -158,14 +161,18 @@ class AekfBank:
         slot = int(free[0])
         self.active[slot] = True
         self.reset(slot, y0, theta0)
+        self.hull[slot] = self.model.default_params if hull is None else hull
         return slot
 
     def remove(self, slot: int) -> None:
         self.active[slot] = False
 
     def reset(self, slot: int, y0: np.ndarray, theta0: np.ndarray | None = None) -> None:
-        """Restart one vessel from a measurement; ``theta0`` warm-starts the fault estimate."""
+        """Restart one vessel from a measurement; ``theta0`` warm-starts the fault estimate.
+        The vessel keeps its hull."""
+        hull = self.hull[slot].copy()
         self._buf[slot] = 0.0
+        self.hull[slot] = hull
         self.restart_state(slot, y0)
         self.theta[slot] = 0.0 if theta0 is None else theta0
         self.J[slot] = self._j0
@@ -202,7 +209,7 @@ class AekfBank:
         v = _Rows()
         self._bind(self._buf[slots], v)
 
-        fx, F, B = self.model.transition(v.x, dt)
+        fx, F, B = self.model.transition(v.x, dt, v.hull)
         Phi = -B * u.reshape(k, 1, p)  # -B diag(u)
         Pm = F @ v.P @ F.transpose(0, 2, 1) + v.Q  # eq 17
         CPm = Pm[:, :m, :]  # C = [I_m 0]: the measured states come first
@@ -257,7 +264,7 @@ class AekfBank:
             R = a * R + (1.0 - a) * (ytil[:, :, None] * ytil[:, None, :] + CPm[:, :, :m])
         excitation = cfg.lam * v.excitation + (1.0 - cfg.lam) * level
 
-        parts = (x_new, P_new, theta_new, J_new, Ups, Q, R, excitation)
+        parts = (x_new, P_new, theta_new, J_new, Ups, Q, R, excitation, v.hull)
         self._buf[slots] = np.concatenate([a.reshape(k, -1) for a in parts], axis=1)
         # A NaN or inf anywhere in the step reaches x or theta (K, Ups and G multiply into them,
         # and NaN * 0 is NaN), so checking those two covers every array.

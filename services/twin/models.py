@@ -1,15 +1,19 @@
 """Process models for the AEKF (DESIGN 3.3), batched over V vessels.
 
-A model is a small object whose ``transition(x, dt)`` gives, at once (they share their sines
-and cosines): f(x), its Jacobian F = df/dx and the input matrix B of
-x+ = f(x) + B (I - diag theta) u. The measured states come first, so C = [I_m 0] and the
-filter slices instead of multiplying by C. The filter never knows which model it runs.
-Arrays: x (V, n), u (V, p), dt (V,); transition returns (V, n), (V, n, n), (V, n, p).
+A model is a small object whose ``transition(x, dt, hull)`` gives, at once (they share their
+sines and cosines): f(x), its Jacobian F = df/dx and the input matrix B of
+x+ = f(x) + B (I - diag theta) u. ``hull`` holds each vessel's model parameters (columns named
+by ``param_names``; none for the kinematic model), so one bank serves hulls that differ.
+The measured states come first, so C = [I_m 0] and the filter slices instead of multiplying by
+C. The filter never knows which model it runs.
+Arrays: x (V, n), u (V, p), dt (V,), hull (V, q); transition returns (V, n), (V, n, n), (V, n, p).
 """
 
 from typing import Protocol
 
 import numpy as np
+
+from services.twin.otter_params import OtterParams
 
 
 class Model(Protocol):
@@ -19,8 +23,10 @@ class Model(Protocol):
     theta_names: tuple[str, ...]
     n_measured: int  # m: C = [I_m 0]
     angle_states: np.ndarray  # boolean (n,): states that are angles, kept in (-pi, pi]
+    param_names: tuple[str, ...]
+    default_params: np.ndarray  # (q,)
 
-    def transition(self, x: np.ndarray, dt_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+    def transition(self, x: np.ndarray, dt_s: np.ndarray, hull: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
 
 def measurement_matrix(model: Model) -> np.ndarray:
@@ -28,9 +34,10 @@ def measurement_matrix(model: Model) -> np.ndarray:
     return np.eye(len(model.state_names))[: model.n_measured]
 
 
-def plant_step(model: Model, x: np.ndarray, u: np.ndarray, theta: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
+def plant_step(model: Model, x, u, theta, dt_s, hull=None) -> np.ndarray:
     """x+ = f(x) + B (I - diag theta) u, the model used as a plant (stacked over V)."""
-    fx, _, B = model.transition(x, dt_s)
+    hull = np.broadcast_to(model.default_params, (len(x), len(model.param_names))) if hull is None else hull
+    fx, _, B = model.transition(x, dt_s, hull)
     return fx + (B @ ((1.0 - theta) * u)[:, :, None])[:, :, 0]
 
 
@@ -47,12 +54,14 @@ class KinematicModel:
     theta_names = ("theta_a", "theta_r")
     n_measured = 4
     angle_states = np.array([False, False, False, True])
+    param_names = ()
+    default_params = np.zeros(0)
 
     _B_UNIT = np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
     _EYE_FLAT = np.eye(4).ravel()
     _F_ENTRIES = np.array([2, 3, 6, 7])  # (0, 2), (0, 3), (1, 2), (1, 3) of the flattened 4 x 4
 
-    def transition(self, x, dt_s):
+    def transition(self, x, dt_s, hull):
         speed, course = x[:, 2], x[:, 3]
         dt_cos, dt_sin = dt_s * np.cos(course), dt_s * np.sin(course)
         fx = x.copy()
@@ -63,4 +72,56 @@ class KinematicModel:
         return fx, F.reshape(-1, 4, 4), dt_s[:, None, None] * self._B_UNIT
 
 
-MODELS = {"kinematic": KinematicModel}
+class OtterModel:
+    """Command-aware (DESIGN 3.3): x = (N, E, U, psi, r), u = (T_port, T_stbd) from the commanded
+    shaft speeds, theta = (port loss, stbd loss).
+
+    U' = (T_port + T_stbd - d_u U + b)/m11,  psi' = r,  r' = (l (T_port - T_stbd) - d_r r - d_rr |r| r)/m33,
+    discretised by Euler over dt; GNSS measures N, E, U (SOG) and psi (COG). b is the learned
+    surge bias (0 for the book hull). Thrust balances drag in steady state, so a weak propeller
+    shows even on a straight line.
+    """
+
+    name = "otter"
+    state_names = ("north_m", "east_m", "speed_mps", "course_rad", "rate_radps")
+    input_names = ("thrust_port_n", "thrust_stbd_n")
+    theta_names = ("port", "stbd")
+    n_measured = 4
+    angle_states = np.array([False, False, False, True, False])
+    param_names = ("m11_kg", "m33_kgm2", "d_u_nspm", "d_r_nms", "d_rr_nms2", "lever_m", "surge_bias_n")
+
+    def __init__(self) -> None:
+        self.default_params = self.params_row(OtterParams())
+
+    def params_row(self, params) -> np.ndarray:
+        """The hull columns for an OtterParams."""
+        return np.array([getattr(params, name) for name in self.param_names])
+
+    def transition(self, x, dt_s, hull):
+        m11, m33, d_u, d_r, d_rr, lever, bias = hull.T
+        speed, course, rate = x[:, 2], x[:, 3], x[:, 4]
+        dt_cos, dt_sin = dt_s * np.cos(course), dt_s * np.sin(course)
+        abs_rate = np.abs(rate)
+        fx = x.copy()
+        fx[:, 0] += speed * dt_cos
+        fx[:, 1] += speed * dt_sin
+        fx[:, 2] += dt_s * (bias - d_u * speed) / m11
+        fx[:, 3] += dt_s * rate
+        fx[:, 4] -= dt_s * (d_r + d_rr * abs_rate) * rate / m33
+        F = np.tile(np.eye(5).ravel(), (len(x), 1))
+        F[:, self._F_ENTRIES] = np.stack(
+            (dt_cos, -speed * dt_sin, dt_sin, speed * dt_cos, 1.0 - dt_s * d_u / m11, dt_s,
+             1.0 - dt_s * (d_r + 2.0 * d_rr * abs_rate) / m33),
+            axis=1,
+        )  # fmt: skip
+        B = np.zeros((len(x), 5, 2))
+        B[:, 2, :] = (dt_s / m11)[:, None]
+        B[:, 4, 0] = dt_s * lever / m33
+        B[:, 4, 1] = -B[:, 4, 0]
+        return fx, F.reshape(-1, 5, 5), B
+
+    # (0,2) (0,3) (1,2) (1,3) (2,2) (3,4) (4,4) of the flattened 5 x 5
+    _F_ENTRIES = np.array([2, 3, 7, 8, 12, 19, 24])
+
+
+MODELS = {"kinematic": KinematicModel, "otter": OtterModel}

@@ -15,22 +15,23 @@ import numpy as np
 from services.twin.aekf import AekfBank, AekfConfig
 from services.twin.geodesy import NedOrigin
 from services.twin.inputs import GnssInputEstimator, InputConfig, saturate
-from services.twin.models import MODELS
+from services.twin.models import MODELS, OtterModel
+from services.twin.otter_params import OtterParams
+from services.twin.thrust import RPM_PER_RADPS, shaft_lag_mean, thrust_n
 
 Status = Literal["warming_up", "ok", "no_excitation", "reset"]
 
 MAX_SOG_MPS = 30.0
+MAX_RPM = 3000.0  # a command beyond this is garbage, not a fast motor (the Otter saturates ~993)
 
-# The kinematic model at GNSS rates: R from receiver noise (1 m, 0.05 m/s, 1 deg), Q small,
-# lambda 0.985 (DESIGN 3.3b), no online adaptation (it lets R grow without bound); a direction
-# is excited when it would hold theta to a 1-sigma of about 0.25 (level 1 / (2 * 0.25^2)).
-KINEMATIC_GNSS_TUNING = AekfConfig(
-    q0=(1e-2, 1e-2, 1e-4, 1e-4),
-    r0=(1.0, 1.0, 0.05**2, math.radians(1.0) ** 2),
-    lam=0.985,
-    adapt=1.0,
-    excitation_min=8.0,
-)
+# Tuning at GNSS rates (DESIGN 3.3b): R from receiver noise (1 m, 0.05 m/s, 1 deg), Q small,
+# lambda 0.985, no online adaptation (it lets R grow without bound). A direction counts as
+# excited when it would hold theta to a 1-sigma of about 0.25 (level 1 / (2 * 0.25^2)).
+_GNSS_R = (1.0, 1.0, 0.05**2, math.radians(1.0) ** 2)
+TUNING = {
+    "kinematic": AekfConfig(q0=(1e-2, 1e-2, 1e-4, 1e-4), r0=_GNSS_R, lam=0.985, adapt=1.0, excitation_min=8.0),
+    "otter": AekfConfig(q0=(1e-2, 1e-2, 1e-4, 1e-4, 1e-4), r0=_GNSS_R, lam=0.985, adapt=1.0, excitation_min=8.0),
+}
 
 
 def _all_finite(values) -> bool:
@@ -51,8 +52,9 @@ class FixRejected(ValueError):
 @dataclass(frozen=True, slots=True)
 class TwinConfig:
     model: str = "kinematic"
-    aekf: AekfConfig = KINEMATIC_GNSS_TUNING
+    aekf: AekfConfig | None = None  # None: TUNING[model]
     inputs: InputConfig = InputConfig()
+    hull: OtterParams = OtterParams()  # the otter model's parameters (book values or learned)
     origin: NedOrigin | None = None  # None: the first fix
     flat_earth: bool = False  # the paper's eqs 27-28 instead of WGS-84 (with origin=None)
     warmup_fixes: int = 3  # fixes after a (re)start before the estimate counts
@@ -60,6 +62,10 @@ class TwinConfig:
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ValueError(f"unknown model {self.model!r}; known: {', '.join(MODELS)}")
+
+    @property
+    def tuning(self) -> AekfConfig:
+        return self.aekf or TUNING[self.model]
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,7 +84,13 @@ class Estimate:
 
 @dataclass
 class Twin:
-    """A single vessel's twin. ``rejections`` counts refused fixes by reason."""
+    """A single vessel's twin. ``rejections`` counts refused fixes by reason.
+
+    Inputs per model: ``kinematic`` derives (a, r) from the fixes unless ``inputs`` gives them;
+    ``otter`` turns propulsion commands (rpm) into thrusts through the thrust law and the shaft
+    lag. A command applies from its time on: it comes with a fix (``commands=``) or on its own
+    (``command()``), and each step uses the mean thrust of the shafts since the previous fix.
+    """
 
     config: TwinConfig = field(default_factory=TwinConfig)
     rejections: Counter = field(default_factory=Counter)
@@ -86,16 +98,29 @@ class Twin:
 
     def __post_init__(self) -> None:
         self.model = MODELS[self.config.model]()
-        self._bank = AekfBank(self.model, self.config.aekf, capacity=1)
+        self._bank = AekfBank(self.model, self.config.tuning, capacity=1)
         self._inputs = GnssInputEstimator(self.config.inputs)
         self._origin = self.config.origin
         self._slot: int | None = None
         self._t_last: float | None = None
         self._fixes_since_start = 0
+        self._n_cmd: np.ndarray | None = None  # the shaft command in force (port, stbd), rad/s
+        self._shaft_radps = np.zeros(2)  # the shafts' speed at _t_shaft
+        self._t_shaft = -math.inf
+        self._thrust_sum, self._thrust_time_s = np.zeros(2), 0.0  # thrust integral since the last fix
 
     @property
     def origin(self) -> NedOrigin | None:
         return self._origin
+
+    def command(self, t_s: float, port_rpm_cmd: float, stbd_rpm_cmd: float) -> None:
+        """A propulsion command (commanded shaft speeds, rpm) in force from t_s on."""
+        try:
+            self._validate_command((port_rpm_cmd, stbd_rpm_cmd))
+        except FixRejected as rejected:
+            self.rejections[rejected.reason] += 1
+            raise
+        self._set_command(t_s, (port_rpm_cmd, stbd_rpm_cmd))
 
     def feed(
         self,
@@ -105,11 +130,17 @@ class Twin:
         sog_mps: float,
         cog_deg: float,
         inputs: tuple[float, ...] | None = None,
+        commands: tuple[float, float] | None = None,
     ) -> Estimate:
-        """Add a fix (receiver time, WGS-84 position, speed and course over ground). ``inputs``
-        overrides the GNSS-derived ones (the model's input_names, e.g. known a and r)."""
+        """Add a fix (receiver time, WGS-84 position, speed and course over ground).
+        ``inputs`` overrides the kinematic model's GNSS-derived (a, r); ``commands`` is the
+        propulsion command (port, stbd rpm) in force from this fix on."""
         try:
             self._validate(t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs)
+            if commands is not None:
+                self._validate_command(commands)
+            elif isinstance(self.model, OtterModel) and self._n_cmd is None:
+                raise FixRejected("no_command", "the otter model needs a propulsion command first")
         except FixRejected as rejected:
             self.rejections[rejected.reason] += 1
             raise
@@ -117,17 +148,15 @@ class Twin:
             self._origin = NedOrigin(lat_deg, lon_deg, flat_earth=self.config.flat_earth)
         north, east = self._origin.to_ne(lat_deg, lon_deg)
         derived = self._inputs.update(t_s, sog_mps, math.radians(cog_deg))
-        if inputs is None:
-            u = np.array([derived.a_mps2, derived.r_radps])
-        else:  # supplied inputs are saturated like derived ones (eqs 7-8)
-            cfg = self.config.inputs
-            u = saturate(np.asarray(inputs, dtype=float), np.array([cfg.a_max_mps2, cfg.r_max_radps]))
+        u = self._step_inputs(t_s, derived, inputs)
+        if commands is not None:
+            self._set_command(t_s, commands)
         y = np.array([float(north), float(east), sog_mps, derived.course_rad])
 
         status: Status = "warming_up"
         excited = np.zeros(self._bank.p, dtype=bool)
         if self._slot is None:
-            self._slot = self._bank.add(y)
+            self._slot = self._bank.add(y, hull=self._hull_row())
             self._fixes_since_start = 1
         elif derived.restarted:
             self._bank.restart_state(self._slot, y)
@@ -144,6 +173,44 @@ class Twin:
                 status = "no_excitation" if result.frozen[0] or derived.low_speed else "ok"
         self._t_last = t_s
         return self._estimate(t_s, status, excited, u, derived.low_speed)
+
+    def _hull_row(self):
+        return self.model.params_row(self.config.hull) if isinstance(self.model, OtterModel) else None
+
+    def _step_inputs(self, t_s: float, derived, inputs) -> np.ndarray:
+        """u for the step that ends at this fix."""
+        if isinstance(self.model, OtterModel):
+            self._advance_shafts(t_s)
+            hull = self.config.hull
+            if self._thrust_time_s > 0.0:
+                u = self._thrust_sum / self._thrust_time_s
+            else:
+                u = thrust_n(self._shaft_radps, hull.k_fwd, hull.k_rev)
+            self._thrust_sum, self._thrust_time_s = np.zeros(2), 0.0
+            return u
+        if inputs is None:
+            return np.array([derived.a_mps2, derived.r_radps])
+        cfg = self.config.inputs  # supplied inputs are saturated like derived ones (eqs 7-8)
+        return saturate(np.asarray(inputs, dtype=float), np.array([cfg.a_max_mps2, cfg.r_max_radps]))
+
+    def _set_command(self, t_s: float, rpm) -> None:
+        hull = self.config.hull
+        n_cmd = np.clip(np.asarray(rpm, dtype=float) / RPM_PER_RADPS, -hull.n_max_radps, hull.n_max_radps)
+        if self._n_cmd is None:  # the first command we hear of: take the shafts as settled on it
+            self._shaft_radps, self._t_shaft = n_cmd, t_s
+        self._advance_shafts(t_s)
+        self._n_cmd = n_cmd
+
+    def _advance_shafts(self, t_s: float) -> None:
+        """Run the shaft lag under the command in force up to t_s, integrating the thrust.
+        A message older than the shafts' clock (commands and fixes travel apart) moves nothing."""
+        if self._n_cmd is None or t_s <= self._t_shaft:
+            return
+        hull, dt = self.config.hull, t_s - self._t_shaft
+        n_mean, self._shaft_radps = shaft_lag_mean(self._shaft_radps, self._n_cmd, dt, hull.shaft_tau_s)
+        self._thrust_sum += dt * thrust_n(n_mean, hull.k_fwd, hull.k_rev)
+        self._thrust_time_s += dt
+        self._t_shaft = t_s
 
     def _validate(self, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs) -> None:
         values = (t_s, lat_deg, lon_deg, sog_mps, cog_deg)
@@ -165,6 +232,12 @@ class Twin:
                 raise FixRejected("repeated_timestamp", f"t_s {t_s} repeats the last fix")
             if t_s < self._t_last:
                 raise FixRejected("out_of_order", f"t_s {t_s} is older than the last fix {self._t_last}")
+
+    def _validate_command(self, rpm) -> None:
+        if len(rpm) != 2 or not _all_finite(rpm):
+            raise FixRejected("bad_command", f"need finite (port_rpm_cmd, stbd_rpm_cmd), got {rpm}")
+        if max(abs(v) for v in rpm) > MAX_RPM:
+            raise FixRejected("command_out_of_range", f"|rpm| > {MAX_RPM}: {rpm}")
 
     def _estimate(self, t_s, status, excited, u, low_speed) -> Estimate:
         bank, slot, m = self._bank, self._slot, self.model
