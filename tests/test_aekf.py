@@ -22,7 +22,7 @@ def paper_reference(config: AekfConfig, ys, us, dts):
     lam, a = config.lam, config.adapt
     thetas, xs = [], []
     for y, u, dt in zip(ys[1:], us, dts):
-        fx, F, B = (arr[0] for arr in MODEL.transition(x[None], np.array([dt])))
+        fx, F, B = (arr[0] for arr in MODEL.transition(x[None], np.array([dt]), np.zeros((1, 0))))
         Phi = -B @ np.diag(u)
         Pm = F @ P @ F.T + Q
         Sig = C @ Pm @ C.T + R

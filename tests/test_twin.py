@@ -7,7 +7,7 @@ import pytest
 
 from services.twin.geodesy import NedOrigin
 from services.twin.models import KinematicModel, plant_step
-from services.twin.twin import FixRejected, Twin
+from services.twin.twin import FixRejected, Twin, TwinConfig
 
 ORIGIN = NedOrigin(63.43, 10.40)
 
@@ -52,11 +52,11 @@ def test_a_healthy_vessel_with_known_inputs_reads_no_fault():
 
 
 def test_statuses_through_start_warm_up_and_a_stop():
-    twin = Twin()
-    statuses = [twin.feed(0.2 * k, 63.43 + 1e-5 * k, 10.40, 2.0, 0.0).status for k in range(1, 4)]
+    twin = Twin(TwinConfig(warmup_s=1.0))
+    statuses = [twin.feed(0.2 * k, 63.43 + 1e-5 * k, 10.40, 2.0, 0.0).status for k in range(1, 8)]
     # a steady straight leg gives the GNSS-only kinematic model nothing to see (DESIGN 3.3)
-    assert statuses == ["warming_up", "warming_up", "no_excitation"]
-    stopped = [twin.feed(1.0 + 0.2 * k, 63.4304, 10.40, 0.0, 123.0) for k in range(30)]
+    assert statuses == ["warming_up"] * 5 + ["no_excitation"] * 2
+    stopped = [twin.feed(2.0 + 0.2 * k, 63.4304, 10.40, 0.0, 123.0) for k in range(30)]
     assert all(e.low_speed for e in stopped)
     assert stopped[-1].status == "no_excitation"
     assert not any(stopped[-1].excited.values())
@@ -132,5 +132,5 @@ def test_a_step_that_blows_up_is_reported_as_reset_and_the_twin_recovers():
     est = twin.feed(1.2, 63.43, 10.40, 1.0, 0.0, inputs=(0.0, 0.0))
     assert est.status == "reset" and twin.resets == 1
     assert all(math.isfinite(v) for v in est.state.values())
-    later = [twin.feed(1.2 + 0.2 * k, 63.43, 10.40, 1.0, 0.0, inputs=(0.0, 0.0)) for k in range(1, 4)]
-    assert later[-1].status in ("ok", "no_excitation")
+    later = [twin.feed(1.2 + 0.2 * k, 63.43, 10.40, 1.0, 0.0, inputs=(0.0, 0.0)) for k in range(1, 80)]
+    assert later[-1].status == "no_excitation"  # judged again after warm-up (and nothing moves)

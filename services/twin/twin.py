@@ -14,9 +14,11 @@ import numpy as np
 
 from services.twin.aekf import AekfBank, AekfConfig
 from services.twin.geodesy import NedOrigin
+from services.twin.isolation import kinematic_side_losses
 from services.twin.inputs import GnssInputEstimator, InputConfig, saturate
 from services.twin.models import MODELS, OtterModel
 from services.twin.otter_params import OtterParams
+from services.twin.scenarios import SIDES
 from services.twin.thrust import RPM_PER_RADPS, shaft_lag_mean, thrust_n
 
 Status = Literal["warming_up", "ok", "no_excitation", "reset"]
@@ -57,7 +59,8 @@ class TwinConfig:
     hull: OtterParams = OtterParams()  # the otter model's parameters (book values or learned)
     origin: NedOrigin | None = None  # None: the first fix
     flat_earth: bool = False  # the paper's eqs 27-28 instead of WGS-84 (with origin=None)
-    warmup_fixes: int = 3  # fixes after a (re)start before the estimate counts
+    warmup_fixes: int = 3  # fixes after a (re)start before the estimate counts (the inputs need 3)
+    warmup_s: float = 15.0  # and vessel seconds: about one forgetting window (1 / (1 - 0.985) fixes at 5 Hz)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -80,6 +83,9 @@ class Estimate:
     excited: dict[str, bool]  # whether this fix let the direction be seen at all
     inputs: dict[str, float]
     low_speed: bool  # below the COG speed floor: course held
+    loss: dict[str, float]  # per propeller ("port", "stbd"); theta itself for the otter model
+    loss_std: dict[str, float]
+    side_excited: dict[str, bool]  # enough recent excitation to judge that propeller
 
 
 @dataclass
@@ -104,10 +110,12 @@ class Twin:
         self._slot: int | None = None
         self._t_last: float | None = None
         self._fixes_since_start = 0
+        self._t_start = -math.inf  # vessel time of the last (re)start
         self._n_cmd: np.ndarray | None = None  # the shaft command in force (port, stbd), rad/s
         self._shaft_radps = np.zeros(2)  # the shafts' speed at _t_shaft
         self._t_shaft = -math.inf
         self._thrust_sum, self._thrust_time_s = np.zeros(2), 0.0  # thrust integral since the last fix
+        self._r_input_last = 0.0  # the kinematic course-rate input of the last fix
 
     @property
     def origin(self) -> NedOrigin | None:
@@ -157,22 +165,23 @@ class Twin:
         excited = np.zeros(self._bank.p, dtype=bool)
         if self._slot is None:
             self._slot = self._bank.add(y, hull=self._hull_row())
-            self._fixes_since_start = 1
+            self._fixes_since_start, self._t_start = 1, t_s
         elif derived.restarted:
             self._bank.restart_state(self._slot, y)
-            self._fixes_since_start = 1
+            self._fixes_since_start, self._t_start = 1, t_s
         else:
             result = self._bank.step([self._slot], y[None, :], u[None, :], np.array([t_s - self._t_last]))
             self._fixes_since_start += 1
             excited = result.excited[0]
             if result.reset[0]:
                 self.resets += 1
-                self._fixes_since_start = 1
+                self._fixes_since_start, self._t_start = 1, t_s
                 status = "reset"
-            elif self._fixes_since_start >= self.config.warmup_fixes:
+            elif self._fixes_since_start >= self.config.warmup_fixes and t_s - self._t_start >= self.config.warmup_s:
                 status = "no_excitation" if result.frozen[0] or derived.low_speed else "ok"
+        dt = t_s - self._t_last if self._t_last is not None else 0.0
         self._t_last = t_s
-        return self._estimate(t_s, status, excited, u, derived.low_speed)
+        return self._estimate(t_s, status, excited, u, derived.low_speed, dt)
 
     def _hull_row(self):
         return self.model.params_row(self.config.hull) if isinstance(self.model, OtterModel) else None
@@ -239,9 +248,38 @@ class Twin:
         if max(abs(v) for v in rpm) > MAX_RPM:
             raise FixRejected("command_out_of_range", f"|rpm| > {MAX_RPM}: {rpm}")
 
-    def _estimate(self, t_s, status, excited, u, low_speed) -> Estimate:
+    def side_excitation(self) -> dict[str, float]:
+        """Smoothed excitation per propeller: theta's own for the otter model; for the kinematic
+        model both sides rest on both directions, so the weaker one."""
+        if self._slot is None:
+            return {side: 0.0 for side in SIDES}
+        level = self._bank.excitation[self._slot]
+        per_side = level if isinstance(self.model, OtterModel) else np.full(2, level.min())
+        return dict(zip(SIDES, per_side.tolist()))
+
+    def _side_losses(self, u: np.ndarray, dt_s: float):
+        """(loss, loss_std, side_excited) per propeller, each a pair (port, stbd)."""
+        bank, slot = self._bank, self._slot
+        theta, std = bank.theta[slot], bank.theta_std(slot)[0]
+        enough = bank.excitation[slot] >= self.config.tuning.excitation_min
+        if isinstance(self.model, OtterModel):
+            return theta, std, enough
+        r_dot = (u[1] - self._r_input_last) / dt_s if dt_s > 0.0 else 0.0
+        speed = bank.x[slot, 2]
+
+        def losses(th):
+            return kinematic_side_losses(th[0], th[1], u[0], u[1], r_dot, speed, self.config.hull)
+
+        port, stbd, port_seen, stbd_seen = losses(theta)
+        spread = [np.subtract(losses(theta + np.eye(2)[j] * std[j])[:2], (port, stbd)) for j in range(2)]
+        loss_std = np.sqrt(spread[0] ** 2 + spread[1] ** 2)  # first-order propagation of theta's 1-sigma
+        return np.array([port, stbd]), loss_std, np.array([port_seen, stbd_seen]) & enough.all()
+
+    def _estimate(self, t_s, status, excited, u, low_speed, dt_s) -> Estimate:
         bank, slot, m = self._bank, self._slot, self.model
         names = m.theta_names
+        loss, loss_std, side_excited = self._side_losses(u, dt_s)
+        self._r_input_last = u[1]
         return Estimate(
             t_s=t_s,
             model=m.name,
@@ -253,4 +291,7 @@ class Twin:
             excited=dict(zip(names, (bool(e) for e in excited))),
             inputs=dict(zip(m.input_names, u.tolist())),
             low_speed=low_speed,
+            loss=dict(zip(SIDES, np.asarray(loss, dtype=float).tolist())),
+            loss_std=dict(zip(SIDES, np.asarray(loss_std, dtype=float).tolist())),
+            side_excited=dict(zip(SIDES, (bool(e) and status == "ok" for e in side_excited))),
         )

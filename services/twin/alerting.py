@@ -1,0 +1,87 @@
+"""The alert rule for a value that must stay low (DESIGN 4), pure and on vessel time.
+
+As in Prometheus alerting, per (kind, side, level): ok -> pending when the value reaches the
+threshold with enough excitation; pending -> firing once it has stayed there ``for_s`` of
+vessel time (back to ok if it drops or excitation is lost first); firing -> resolved once it
+has stayed below threshold - hysteresis for ``clear_s``. An unexcited estimate proves nothing:
+it neither advances a pending alert nor clears a firing one. ``propwatch analyze`` and the
+aggregator run the same rule.
+"""
+
+from dataclasses import dataclass
+from typing import Literal
+
+State = Literal["ok", "pending", "firing", "resolved"]
+
+
+@dataclass(frozen=True, slots=True)
+class AlertRule:
+    kind: str  # "propeller_loss", "propulsion_efficiency"
+    side: str | None  # "port", "stbd" or None
+    level: str  # "warning", "critical"
+    threshold: float
+    for_s: float = 10.0
+    clear_s: float = 10.0
+    hysteresis: float = 0.05
+
+
+def default_rules(warning: float = 0.15, critical: float = 0.40, for_s: float = 10.0, clear_s: float = 10.0, hysteresis: float = 0.05) -> list[AlertRule]:
+    rules = []
+    for kind, sides in (("propeller_loss", ("port", "stbd")), ("propulsion_efficiency", (None,))):
+        for side in sides:
+            for level, threshold in (("warning", warning), ("critical", critical)):
+                rules.append(AlertRule(kind, side, level, threshold, for_s, clear_s, hysteresis))
+    return rules
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    rule: AlertRule
+    state: State
+    t_s: float  # vessel time of the transition
+    since_s: float  # vessel time the condition began (pending start, or clearing start)
+    value: float
+
+
+class AlertTracker:
+    """One rule's state machine. ``update`` returns the transition it made, if any."""
+
+    def __init__(self, rule: AlertRule) -> None:
+        self.rule = rule
+        self.state: State = "ok"
+        self._since: float | None = None  # start of the pending or clearing condition
+
+    def update(self, t_s: float, value: float, excited: bool) -> Transition | None:
+        rule = self.rule
+        if not excited:
+            if self.state == "pending":
+                return self._go("ok", t_s, value)
+            self._since = None  # a firing alert must clear on continuous evidence
+            return None
+        above = value >= rule.threshold
+        if self.state in ("ok", "resolved"):
+            if above:
+                self._since = t_s
+                return self._go("pending", t_s, value, since=t_s)
+            return None
+        if self.state == "pending":
+            if not above:
+                return self._go("ok", t_s, value)
+            if t_s - self._since >= rule.for_s:
+                return self._go("firing", t_s, value, since=self._since)
+            return None
+        # firing
+        if value >= rule.threshold - rule.hysteresis:
+            self._since = None
+            return None
+        if self._since is None:
+            self._since = t_s
+        if t_s - self._since >= rule.clear_s:
+            return self._go("resolved", t_s, value, since=self._since)
+        return None
+
+    def _go(self, state: State, t_s: float, value: float, since: float | None = None) -> Transition:
+        self.state = state
+        if state in ("ok", "resolved"):
+            self._since = None
+        return Transition(self.rule, state, t_s, t_s if since is None else since, value)
