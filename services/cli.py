@@ -3,6 +3,7 @@
 import argparse
 import sys
 
+from services import offline
 from services.twin.aekf import AekfConfig
 from services.twin.papersim import FAULT_TRUE, run_paper_sim, settle_times
 
@@ -65,6 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="propwatch", description="Propeller-fault digital twins for a fleet of ASVs.")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_reproduce(sub)
+    offline.add_parsers(sub)
     return parser
 
 

@@ -47,8 +47,8 @@ def lowpass_step(y_prev, x, dt_s, tau_s):
 
 @dataclass(frozen=True, slots=True)
 class InputConfig:
-    tau_a_s: float = 0.5  # low-pass time constant of the acceleration input
-    tau_r_s: float = 0.5  # low-pass time constant of the course-rate input
+    tau_a_s: float = 2.0  # low-pass time constant of the acceleration input (0.5 s let 5 Hz noise through)
+    tau_r_s: float = 2.0  # low-pass time constant of the course-rate input
     a_max_mps2: float = 4.0
     r_max_radps: float = 1.5
     min_speed_mps: float = 0.2  # below this COG is meaningless: course is held

@@ -5,7 +5,9 @@
   the force and moment that the motion u = (a, r) needs (inverse dynamics) and that the
   fault-corrected motion ((1 - theta_a) a, (1 - theta_r) r) needs; allocated to the two
   propellers, per side loss = clip(1 - T_faulty / T_true, 0, 1). A side whose T_true is near
-  zero says nothing about its propeller and is reported as not excited.
+  zero says nothing about its propeller and is reported as not excited. The yaw row leaves out
+  m33 r': r' would come from differencing a COG-derived rate at GNSS rate, whose noise
+  (~0.1 rad/s^2 at 5 Hz, 1 deg COG) dwarfs the term itself in a turn (~0.003 rad/s^2).
 - A loss on both sides alike is not a propeller fault (fouling, payload, a head current look the
   same): ``propulsion_efficiency`` is the common part, min(port, stbd), and ``propeller_loss``
   is each side's loss above it.
@@ -21,16 +23,16 @@ from services.twin.thrust import allocate
 MIN_SIDE_THRUST_N = 5.0  # below this T_true, a ratio of thrusts is noise
 
 
-def _side_thrusts(a, r, r_dot, speed, hull: OtterParams):
+def _side_thrusts(a, r, speed, hull: OtterParams):
     surge = hull.m11_kg * a + hull.d_u_nspm * speed - hull.surge_bias_n
-    yaw = hull.m33_kgm2 * r_dot + hull.d_r_nms * r + hull.d_rr_nms2 * np.abs(r) * r
+    yaw = hull.d_r_nms * r + hull.d_rr_nms2 * np.abs(r) * r
     return allocate(surge, yaw, hull.lever_m)
 
 
-def kinematic_side_losses(theta_a, theta_r, a, r, r_dot, speed, hull: OtterParams = OtterParams()):
+def kinematic_side_losses(theta_a, theta_r, a, r, speed, hull: OtterParams = OtterParams()):
     """(port loss, stbd loss, port excited, stbd excited) from the kinematic model's faults."""
-    true_p, true_s = _side_thrusts(a, r, r_dot, speed, hull)
-    faulty_p, faulty_s = _side_thrusts((1 - theta_a) * a, (1 - theta_r) * r, (1 - theta_r) * r_dot, speed, hull)
+    true_p, true_s = _side_thrusts(a, r, speed, hull)
+    faulty_p, faulty_s = _side_thrusts((1 - theta_a) * a, (1 - theta_r) * r, speed, hull)
     out = []
     for true, faulty in ((true_p, faulty_p), (true_s, faulty_s)):
         seen = np.abs(true) >= MIN_SIDE_THRUST_N

@@ -115,7 +115,6 @@ class Twin:
         self._shaft_radps = np.zeros(2)  # the shafts' speed at _t_shaft
         self._t_shaft = -math.inf
         self._thrust_sum, self._thrust_time_s = np.zeros(2), 0.0  # thrust integral since the last fix
-        self._r_input_last = 0.0  # the kinematic course-rate input of the last fix
 
     @property
     def origin(self) -> NedOrigin | None:
@@ -179,9 +178,8 @@ class Twin:
                 status = "reset"
             elif self._fixes_since_start >= self.config.warmup_fixes and t_s - self._t_start >= self.config.warmup_s:
                 status = "no_excitation" if result.frozen[0] or derived.low_speed else "ok"
-        dt = t_s - self._t_last if self._t_last is not None else 0.0
         self._t_last = t_s
-        return self._estimate(t_s, status, excited, u, derived.low_speed, dt)
+        return self._estimate(t_s, status, excited, u, derived.low_speed)
 
     def _hull_row(self):
         return self.model.params_row(self.config.hull) if isinstance(self.model, OtterModel) else None
@@ -257,29 +255,27 @@ class Twin:
         per_side = level if isinstance(self.model, OtterModel) else np.full(2, level.min())
         return dict(zip(SIDES, per_side.tolist()))
 
-    def _side_losses(self, u: np.ndarray, dt_s: float):
+    def _side_losses(self, u: np.ndarray):
         """(loss, loss_std, side_excited) per propeller, each a pair (port, stbd)."""
         bank, slot = self._bank, self._slot
         theta, std = bank.theta[slot], bank.theta_std(slot)[0]
         enough = bank.excitation[slot] >= self.config.tuning.excitation_min
         if isinstance(self.model, OtterModel):
             return theta, std, enough
-        r_dot = (u[1] - self._r_input_last) / dt_s if dt_s > 0.0 else 0.0
         speed = bank.x[slot, 2]
 
         def losses(th):
-            return kinematic_side_losses(th[0], th[1], u[0], u[1], r_dot, speed, self.config.hull)
+            return kinematic_side_losses(th[0], th[1], u[0], u[1], speed, self.config.hull)
 
         port, stbd, port_seen, stbd_seen = losses(theta)
         spread = [np.subtract(losses(theta + np.eye(2)[j] * std[j])[:2], (port, stbd)) for j in range(2)]
         loss_std = np.sqrt(spread[0] ** 2 + spread[1] ** 2)  # first-order propagation of theta's 1-sigma
         return np.array([port, stbd]), loss_std, np.array([port_seen, stbd_seen]) & enough.all()
 
-    def _estimate(self, t_s, status, excited, u, low_speed, dt_s) -> Estimate:
+    def _estimate(self, t_s, status, excited, u, low_speed) -> Estimate:
         bank, slot, m = self._bank, self._slot, self.model
         names = m.theta_names
-        loss, loss_std, side_excited = self._side_losses(u, dt_s)
-        self._r_input_last = u[1]
+        loss, loss_std, side_excited = self._side_losses(u)
         return Estimate(
             t_s=t_s,
             model=m.name,

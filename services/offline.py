@@ -1,0 +1,162 @@
+"""``propwatch simulate``, ``calibrate`` and ``analyze``: the twin over files, no network."""
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import msgspec
+
+from services.logs import NoUsableFix, read_log
+from services.twin.analysis import TRACE_COLUMNS, analyze, choose_model
+from services.twin.calibration import calibrate
+from services.twin.otter_params import OtterParams, OtterPlantParams, params_from_toml, params_to_toml
+from services.twin.otter_plant import Current
+from services.twin.scenarios import SCENARIOS, parse_fault, waypoints_from_csv
+from services.twin.simulator import LOG_COLUMNS, GnssModel, SimConfig, simulate
+
+
+def add_parsers(sub) -> None:
+    sim = sub.add_parser("simulate", help="simulate an Otter run and write its GNSS + command log")
+    sim.add_argument("--scenario", choices=sorted(SCENARIOS), default="straight")
+    sim.add_argument("--waypoints", help="CSV with north_m,east_m (overrides --scenario)")
+    sim.add_argument("--duration", type=float, default=600.0, help="seconds")
+    sim.add_argument("--speed", type=float, default=1.5, help="speed set-point, m/s")
+    sim.add_argument("--fault", action="append", default=[], type=parse_fault, help="e.g. port:0.3@60, stbd:ramp:0.4@30-90, port:pulse:0.5@60-120/10, stbd:dead@60")
+    sim.add_argument("--current", type=_parse_current, default=Current(), help="SPEED@TOWARDS_DEG, e.g. 0.3@120")
+    sim.add_argument("--plant", help="TOML of the plant's parameters (OtterPlantParams), to simulate a hull unlike the book")
+    sim.add_argument("--rate", type=float, default=5.0, help="GNSS rate, Hz")
+    sim.add_argument("--dropout", type=float, default=0.0, help="probability a fix is lost")
+    sim.add_argument("--jitter", type=float, default=0.0, help="timestamp jitter sigma, s")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--out", required=True, help="CSV file to write")
+    sim.set_defaults(run=run_simulate)
+
+    cal = sub.add_parser("calibrate", help="learn a hull from a healthy log with commands")
+    cal.add_argument("log")
+    cal.add_argument("--from", dest="t_from", type=float, help="start, seconds from the log's start")
+    cal.add_argument("--to", dest="t_to", type=float, help="end, seconds from the log's start")
+    cal.add_argument("--params", help="base hull TOML (book values when omitted)")
+    cal.add_argument("--out", required=True, help="hull TOML to write")
+    cal.set_defaults(run=run_calibrate)
+
+    ana = sub.add_parser("analyze", help="run the twin over a log: losses, excitation and alerts")
+    ana.add_argument("log")
+    ana.add_argument("--model", choices=("auto", "kinematic", "otter"), default="auto")
+    ana.add_argument("--params", help="hull TOML from `propwatch calibrate`")
+    ana.add_argument("--learn", type=float, default=0.0, metavar="S", help="learn the hull from the first S s (declared healthy)")
+    ana.add_argument("--vessel", help="vessel id for the report (default: the file name)")
+    ana.add_argument("--json", action="store_true", help="print one JSON object")
+    ana.add_argument("--trace", help="write every estimate to this CSV")
+    ana.set_defaults(run=run_analyze)
+
+
+def _parse_current(text: str) -> Current:
+    try:
+        speed, towards = (float(v) for v in text.split("@"))
+    except ValueError:
+        raise ValueError(f"bad current {text!r}: want SPEED@TOWARDS_DEG, e.g. 0.3@120") from None
+    if not (math.isfinite(speed) and 0.0 <= speed <= 3.0 and math.isfinite(towards)):
+        raise ValueError(f"current speed must be in [0, 3] m/s: {text!r}")
+    return Current(speed, towards % 360.0)
+
+
+def _hull(path: str | None, kind=OtterParams):
+    return params_from_toml(Path(path).read_text(), kind) if path else kind()
+
+
+def run_simulate(args) -> int:
+    waypoints = waypoints_from_csv(Path(args.waypoints).read_text()) if args.waypoints else SCENARIOS[args.scenario]()
+    config = SimConfig(
+        waypoints=waypoints,
+        duration_s=args.duration,
+        speed_mps=args.speed,
+        faults=args.fault,
+        current=args.current,
+        plant=_hull(args.plant, OtterPlantParams),
+        gnss=GnssModel(rate_hz=args.rate, dropout_probability=args.dropout, time_jitter_s=args.jitter),
+        seed=args.seed,
+    )
+    log = simulate(config)
+    with open(args.out, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(LOG_COLUMNS)
+        writer.writerows(zip(*(log[c].tolist() for c in LOG_COLUMNS)))
+    print(f"wrote {len(log['t_s'])} fixes ({args.duration:g} s at {args.rate:g} Hz) to {args.out}", file=sys.stderr)
+    return 0
+
+
+def _read(path: str):
+    try:
+        fixes, report = read_log(path)
+    except NoUsableFix as error:
+        print(f"propwatch: error: {error}", file=sys.stderr)
+        return None, None
+    return fixes, report
+
+
+def run_calibrate(args) -> int:
+    fixes, report = _read(args.log)
+    if fixes is None:
+        return 2
+    if not report.has_commands:
+        print("propwatch: error: calibration needs port_rpm_cmd and stbd_rpm_cmd on every fix", file=sys.stderr)
+        return 2
+    t0 = fixes[0].t_s
+    lo = t0 + (args.t_from if args.t_from is not None else 0.0)
+    hi = t0 + (args.t_to if args.t_to is not None else math.inf)
+    chosen = [(f.t_s, f.lat_deg, f.lon_deg, f.sog_mps, f.cog_deg, f.port_rpm_cmd, f.stbd_rpm_cmd) for f in fixes if lo <= f.t_s <= hi]
+    result = calibrate(chosen, _hull(args.params))
+    header = f"propwatch calibrate {args.log}\n{result.summary()}"
+    Path(args.out).write_text(params_to_toml(result.params, header))
+    print(result.summary())
+    print(f"wrote {args.out}")
+    return 0
+
+
+def run_analyze(args) -> int:
+    fixes, report = _read(args.log)
+    if fixes is None:
+        return 2
+    hull = _hull(args.params)
+    result = analyze(fixes, model=choose_model(fixes, args.model), hull=hull, learn_s=args.learn)
+    vessel = args.vessel or Path(args.log).stem
+    if args.trace:
+        with open(args.trace, "w", newline="") as f:
+            writer = csv.DictWriter(f, TRACE_COLUMNS)
+            writer.writeheader()
+            writer.writerows(result.trace)
+    if args.json:
+        out = result.to_json(vessel)
+        out["fixes"] = {"read": report.fixes, "used": result.fixes_used, "rejected": dict(report.rejected) | dict(result.rejected)}
+        print(json.dumps(out, default=_json_default))
+        return 0
+    _print_report(vessel, args.log, report, result)
+    return 0
+
+
+def _json_default(value):
+    if hasattr(value, "item"):  # numpy scalars
+        return value.item()
+    return msgspec.to_builtins(value)
+
+
+def _print_report(vessel, path, report, result) -> None:
+    t0 = result.trace[0]["t_s"]
+    print(f"{vessel}: {path} ({report.format}), {result.duration_s:.0f} s, model {result.model}"
+          f"{' (GNSS only: cannot see a fault on a steady leg)' if result.model == 'kinematic' else ''}")  # fmt: skip
+    rejected = dict(report.rejected) | {k: v for k, v in result.rejected.items()}
+    print(f"fixes: {report.fixes} read, {result.fixes_used} used; rejected: {rejected or 'none'}")
+    if result.calibration:
+        print(result.calibration.summary())
+    for side, s in result.sides.items():
+        if s["loss_final"] is None:
+            print(f"{side:5s}: no excited estimate: cannot judge this propeller")
+            continue
+        print(f"{side:5s}: loss {s['loss_final']:+.3f} (median of last 30 s), max {s['loss_max']:+.3f}, excitation {s['excitation_final']:.3g}")
+    if not result.alerts:
+        print("alerts: none")
+    for a in result.alerts:
+        cleared = f", cleared at +{a['cleared_s'] - t0:.1f} s" if a["cleared_s"] is not None else ""
+        print(f"alert: {a['level']} {a['kind']}{' ' + a['side'] if a['side'] else ''} at +{a['t_s'] - t0:.1f} s (value {a['value']:.3f} >= {a['threshold']}){cleared}")
