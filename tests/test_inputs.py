@@ -274,14 +274,14 @@ def test_constant_acceleration_and_turn_follow_exact_first_order_response_with_d
 
     outs = feed(est, times, 2.0 + 0.3 * times, [cog_of(1.0 + 0.1 * t) for t in times])
 
-    response = 1.0 - np.exp(-(times - times[0]) / 0.5)
+    response = 1.0 - np.exp(-(times - times[0]) / InputConfig().tau_a_s)
     np.testing.assert_allclose([o.a_mps2 for o in outs], 0.3 * response, rtol=0.0, atol=1e-9)
     np.testing.assert_allclose([o.r_radps for o in outs], 0.1 * response, rtol=0.0, atol=1e-9)
 
 
 def test_constant_acceleration_and_turn_converge_with_default_tau():
     est = GnssInputEstimator()
-    times = alternating_times(60)
+    times = alternating_times(300)  # 60 s: 30 time constants
 
     out = feed(est, times, 2.0 + 0.3 * times, [cog_of(1.0 + 0.1 * t) for t in times])[-1]
 
@@ -291,7 +291,7 @@ def test_constant_acceleration_and_turn_converge_with_default_tau():
 
 def test_cog_wrapping_through_north_gives_steady_positive_turn_rate():
     est = GnssInputEstimator()
-    times = alternating_times(60)
+    times = alternating_times(300)
     course = np.radians(355.0) + 0.1 * times  # passes 359 -> 1 deg after about 0.9 s
 
     outs = feed(est, times, np.full(times.shape, 3.0), [cog_of(c) for c in course])

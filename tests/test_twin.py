@@ -56,7 +56,8 @@ def test_statuses_through_start_warm_up_and_a_stop():
     statuses = [twin.feed(0.2 * k, 63.43 + 1e-5 * k, 10.40, 2.0, 0.0).status for k in range(1, 8)]
     # a steady straight leg gives the GNSS-only kinematic model nothing to see (DESIGN 3.3)
     assert statuses == ["warming_up"] * 5 + ["no_excitation"] * 2
-    stopped = [twin.feed(2.0 + 0.2 * k, 63.4304, 10.40, 0.0, 123.0) for k in range(30)]
+    stopped = [twin.feed(2.0 + 0.2 * k, 63.4304, 10.40, 0.0, 123.0) for k in range(100)]  # 20 s: the
+    # deceleration input has died away through its 2 s low-pass
     assert all(e.low_speed for e in stopped)
     assert stopped[-1].status == "no_excitation"
     assert not any(stopped[-1].excited.values())
