@@ -15,6 +15,7 @@ def test_bench_twin_prints_json_per_model():
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     results = json.loads(done.stdout)
-    assert [r["model"] for r in results] == ["kinematic"]
-    assert set(results[0]["batched_steps_per_s"]) == {"1", "3"}
-    assert results[0]["single_vessel_steps_per_s"] > 0 and results[0]["twin_fixes_per_s"] > 0
+    assert [r["model"] for r in results] == ["kinematic", "otter"]
+    for result in results:
+        assert set(result["batched_steps_per_s"]) == {"1", "3"}
+        assert result["single_vessel_steps_per_s"] > 0 and result["twin_fixes_per_s"] > 0

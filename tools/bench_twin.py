@@ -54,9 +54,11 @@ def bench_twin(model_name: str, seconds: float) -> float:
     twin = Twin(TwinConfig(model=model_name))
     state = {"t": 0.0}
 
+    commands = (690.0, 690.0) if model_name == "otter" else None  # the otter twin needs them
+
     def feed():
         t = state["t"] = state["t"] + 0.2
-        twin.feed(t, 63.43 + 1e-6 * t, 10.40 + 2e-6 * t, 1.5, (10.0 * t) % 360.0)
+        twin.feed(t, 63.43 + 1e-6 * t, 10.40 + 2e-6 * t, 1.5, (10.0 * t) % 360.0, commands=commands)
 
     return _rate(feed, 1, seconds)
 

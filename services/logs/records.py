@@ -1,0 +1,154 @@
+"""What the log readers produce: fixes, the per-file report, the error, and the value checks
+that the CSV and NMEA readers share (DESIGN.md section 7).
+
+Everything here is pure Python: no numpy, no I/O.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass, field
+
+KNOT_MPS = 1852.0 / 3600.0
+"""One international knot in m/s."""
+
+MAX_SOG_MPS = 30.0
+"""Fastest plausible speed over ground; anything above is refused (DESIGN.md section 7)."""
+
+STATIONARY_SOG_MPS = 0.2
+"""Below this speed a missing course means "not moving": the course is meaningless there
+(DESIGN.md section 3.2 holds the course input below about 0.2 m/s), so 0.0 stands in for it."""
+
+EPOCH_TIME_MIN_S = 1e8
+"""A time at or above this (1973-03-03) is read as UTC seconds since the epoch, else relative."""
+
+EPOCH_TIME_MAX_S = 4102444800.0
+"""2100-01-01T00:00:00Z: later epoch times are refused as corrupt."""
+
+MAX_ABS_RPM = 10000.0
+"""Sanity bound on commanded shaft speed (the Otter's motors top out near 1000 rpm)."""
+
+# Reasons for refusing a value, shared by both readers.
+NOT_FINITE = "not_finite"
+LAT_OUT_OF_RANGE = "lat_out_of_range"
+LON_OUT_OF_RANGE = "lon_out_of_range"
+SOG_OUT_OF_RANGE = "sog_out_of_range"
+COG_OUT_OF_RANGE = "cog_out_of_range"
+HEADING_OUT_OF_RANGE = "heading_out_of_range"
+REPEATED_TIMESTAMP = "repeated_timestamp"
+OUT_OF_ORDER = "out_of_order"
+
+FIX_KINDS = ("none", "gps", "dgps", "rtk_float", "rtk_fixed")
+
+
+@dataclass(frozen=True, slots=True)
+class LogFix:
+    """One accepted GNSS fix read from a log."""
+
+    t_s: float  # UTC epoch seconds when the log gives a date, else relative to the first fix
+    lat_deg: float
+    lon_deg: float
+    sog_mps: float
+    cog_deg: float  # [0, 360)
+    port_rpm_cmd: float | None = None  # commanded shaft speed, rpm (CSV only)
+    stbd_rpm_cmd: float | None = None
+    heading_deg: float | None = None  # true heading (NMEA HDT/HDG, CSV heading_deg), [0, 360)
+    fix: str | None = None  # one of FIX_KINDS, from GGA quality where present
+    hdop: float | None = None
+    sats: int | None = None
+
+
+@dataclass
+class LogReport:
+    """What reading one file did, so that nothing is lost silently.
+
+    Accounting: every record examined (a CSV data row, or an NMEA sentence or stretch of junk)
+    ends in exactly one place, so ``records == used + sum(rejected) + sum(ignored)``.
+    For NMEA, a sentence that was valid but whose epoch gave no fix is counted in ``rejected``
+    under the epoch's reason (``no_velocity``, ``no_course``, ``unpositioned_epoch``...), so the
+    counts are sentences, not epochs; ``fixes`` counts epochs that became fixes.
+    """
+
+    path: str
+    format: str  # "csv" or "nmea"
+    lines: int = 0  # physical lines (NMEA) or data rows (CSV) read
+    fixes: int = 0
+    rejected: collections.Counter = field(default_factory=collections.Counter)
+    ignored: collections.Counter = field(default_factory=collections.Counter)
+    has_commands: bool = False  # every fix has both rpm commands
+    epoch_time: bool = False  # t_s is UTC epoch (a date was known)
+    records: int = 0  # records examined (CSV rows; NMEA sentences and junk stretches)
+    used: int = 0  # records that went into a fix
+    derived: collections.Counter = field(default_factory=collections.Counter)
+    # what was derived -> number of fixes: "sog_cog" (both from consecutive positions),
+    # "cog" (course from positions, speed from the log), "sog" (speed from positions, course
+    # from the log), "cog_stationary" (course set to 0.0 because the log gave none and the
+    # speed is below STATIONARY_SOG_MPS)
+    derived_fixes: list[int] = field(default_factory=list)  # indices into the fix list
+
+    def top_rejections(self, n: int = 5) -> str:
+        if not self.rejected:
+            return "nothing rejected"
+        return ", ".join(f"{reason} {count}" for reason, count in self.rejected.most_common(n))
+
+
+class NoUsableFix(ValueError):
+    """The file yielded no fix at all. ``report`` says what was read and refused."""
+
+    def __init__(self, message: str, report: LogReport | None = None):
+        super().__init__(message)
+        self.report = report
+
+    @classmethod
+    def for_report(cls, report: LogReport) -> "NoUsableFix":
+        return cls(
+            f"no usable fix in {report.path} ({report.format}, {report.lines} lines, "
+            f"{report.records} records): {report.top_rejections()}",
+            report,
+        )
+
+
+class MissingColumn(NoUsableFix):
+    """A CSV log lacks a required column. ``column`` names it."""
+
+    def __init__(self, path: str, column: str, header: list[str]):
+        super().__init__(
+            f"{path}: required column {column!r} missing from the CSV header "
+            f"(found: {', '.join(header) or 'nothing'})"
+        )
+        self.column = column
+
+
+def wrap_360(angle_deg: float) -> float:
+    """Angle into [0, 360); ``x % 360`` alone can return 360.0 for tiny negative x."""
+    wrapped = angle_deg % 360.0
+    return 0.0 if wrapped >= 360.0 else wrapped
+
+
+def check_position(lat_deg: float, lon_deg: float) -> str | None:
+    """The reason a position is refused, or None when it is acceptable."""
+    if not (math.isfinite(lat_deg) and math.isfinite(lon_deg)):
+        return NOT_FINITE
+    if abs(lat_deg) > 90.0:
+        return LAT_OUT_OF_RANGE
+    if abs(lon_deg) > 180.0:
+        return LON_OUT_OF_RANGE
+    return None
+
+
+def check_sog(sog_mps: float) -> str | None:
+    if not math.isfinite(sog_mps):
+        return NOT_FINITE
+    if sog_mps < 0.0 or sog_mps > MAX_SOG_MPS:
+        return SOG_OUT_OF_RANGE
+    return None
+
+
+def check_angle(angle_deg: float, reason: str) -> str | None:
+    """Angles are accepted in [0, 360] (360 is what some receivers send for north)."""
+    if not math.isfinite(angle_deg):
+        return NOT_FINITE
+    if angle_deg < 0.0 or angle_deg > 360.0:
+        return reason
+    return None
