@@ -34,7 +34,7 @@ def _rate(run_once, units_per_call: int, seconds: float) -> float:
 def bench_bank(model_name: str, vessels: int, seconds: float, one_at_a_time: bool = False) -> float:
     rng = np.random.default_rng(0)
     model = MODELS[model_name]()
-    bank = AekfBank(model, TwinConfig(model=model_name).aekf, capacity=vessels)
+    bank = AekfBank(model, TwinConfig(model=model_name).tuning, capacity=vessels)
     m, p = model.n_measured, len(model.theta_names)
     slots = np.array([bank.add(rng.normal(size=m)) for _ in range(vessels)])
     y = rng.normal(size=(vessels, m))
