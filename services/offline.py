@@ -27,6 +27,11 @@ def add_parsers(sub) -> None:
     sim.add_argument("--current", type=_parse_current, default=Current(), help="SPEED@TOWARDS_DEG, e.g. 0.3@120")
     sim.add_argument("--plant", help="TOML of the plant's parameters (OtterPlantParams), to simulate a hull unlike the book")
     sim.add_argument("--rate", type=float, default=5.0, help="GNSS rate, Hz")
+    gnss = GnssModel()
+    sim.add_argument("--pos-sigma", type=float, default=gnss.position_sigma_m, help="white position noise, m")
+    sim.add_argument("--sog-sigma", type=float, default=gnss.sog_sigma_mps, help="SOG noise, m/s")
+    sim.add_argument("--cog-sigma", type=float, default=gnss.cog_sigma_deg, help="COG noise, deg")
+    sim.add_argument("--random-walk", type=float, default=0.0, help="position random walk, m/sqrt(s)")
     sim.add_argument("--dropout", type=float, default=0.0, help="probability a fix is lost")
     sim.add_argument("--jitter", type=float, default=0.0, help="timestamp jitter sigma, s")
     sim.add_argument("--seed", type=int, default=0)
@@ -75,7 +80,15 @@ def run_simulate(args) -> int:
         faults=args.fault,
         current=args.current,
         plant=_hull(args.plant, OtterPlantParams),
-        gnss=GnssModel(rate_hz=args.rate, dropout_probability=args.dropout, time_jitter_s=args.jitter),
+        gnss=GnssModel(
+            rate_hz=args.rate,
+            position_sigma_m=args.pos_sigma,
+            sog_sigma_mps=args.sog_sigma,
+            cog_sigma_deg=args.cog_sigma,
+            random_walk_m_per_sqrt_s=args.random_walk,
+            dropout_probability=args.dropout,
+            time_jitter_s=args.jitter,
+        ),
         seed=args.seed,
     )
     log = simulate(config)

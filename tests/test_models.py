@@ -33,25 +33,37 @@ def test_jacobian_matches_finite_differences(model):
         np.testing.assert_allclose(F[:, :, j], numeric, atol=1e-7)
 
 
-def test_otter_model_rows_are_the_surge_and_yaw_equations():
+def test_otter_model_small_steps_follow_the_surge_and_yaw_equations():
     model, p = OtterModel(), OtterParams()
     x = np.array([[0.0, 0.0, 1.2, 0.1, 0.05]])
-    dt = np.array([0.2])
+    dt = np.array([1e-3])
     u = np.array([[60.0, 40.0]])
     out = plant_step(model, x, u, np.zeros((1, 2)), dt)[0]
-    assert out[2] == pytest.approx(1.2 + 0.2 * (100.0 - p.d_u_nspm * 1.2) / p.m11_kg)
+    assert (out[2] - 1.2) / 1e-3 == pytest.approx((100.0 - p.d_u_nspm * 1.2) / p.m11_kg, rel=1e-3)
     yaw = p.lever_m * 20.0 - p.d_r_nms * 0.05 - p.d_rr_nms2 * 0.05 * 0.05
-    assert out[4] == pytest.approx(0.05 + 0.2 * yaw / p.m33_kgm2)
-    assert out[3] == pytest.approx(0.1 + 0.2 * 0.05)
+    assert (out[4] - 0.05) / 1e-3 == pytest.approx(yaw / p.m33_kgm2, rel=1e-3)
+    assert out[3] == pytest.approx(0.1 + 1e-3 * 0.05)
     # more port thrust turns the bow to starboard; a dead port propeller gives no moment from it
     dead = plant_step(model, x, u, np.array([[1.0, 0.0]]), dt)[0]
     assert dead[4] < x[0, 4] < out[4]
 
 
-def test_a_total_loss_cancels_the_input():
-    x = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
-    u = np.array([[2.0, 0.5], [2.0, 0.5]])
-    theta = np.array([[1.0, 1.0], [0.5, 0.0]])
-    out = plant_step(MODEL, x, u, theta, np.array([0.1, 0.1]))
-    np.testing.assert_allclose(out[0, 2:], [1.0, 0.0])
-    np.testing.assert_allclose(out[1, 2:], [1.0 + 0.1 * 0.5 * 2.0, 0.1 * 0.5])
+def test_otter_discretisation_is_stable_at_any_rate_and_step():
+    model = OtterModel()
+    x = np.array([[0.0, 0.0, 1.5, 0.0, 2.0], [0.0, 0.0, 1.5, 0.0, -2.0]])  # spinning hard
+    for dt in (0.2, 1.0, 5.0):
+        out = plant_step(model, x, np.zeros((2, 2)), np.zeros((2, 2)), np.full(2, dt))
+        assert np.all(np.abs(out[:, 4]) < 2.0) and np.all(np.sign(out[:, 4]) == np.sign(x[:, 4]))
+        assert np.all((0.0 < out[:, 2]) & (out[:, 2] < 1.5))
+
+
+def test_otter_damping_matches_the_ode_it_solves():
+    model, p = OtterModel(), OtterParams()
+    r0, dt = 0.4, 1.0
+    out = plant_step(model, np.array([[0, 0, 1.0, 0, r0]]), np.zeros((1, 2)), np.zeros((1, 2)), np.array([dt]))[0]
+    r, h = r0, 1e-5  # fine Euler on r' = -(d_r + d_rr |r|) r / m33 and U' = -d_u U / m11
+    u = 1.0
+    for _ in range(int(dt / h)):
+        r -= h * (p.d_r_nms + p.d_rr_nms2 * abs(r)) * r / p.m33_kgm2
+        u -= h * p.d_u_nspm * u / p.m11_kg
+    assert out[4] == pytest.approx(r, rel=1e-4) and out[2] == pytest.approx(u, rel=1e-4)

@@ -76,7 +76,7 @@ def analyze(fixes, model: str = "auto", hull: OtterParams = OtterParams(), learn
         hull = calibration.params
     twin = Twin(TwinConfig(model=model, hull=hull))
     trackers = [AlertTracker(rule) for rule in (rules or default_rules())]
-    result = AnalysisResult(model, float(fixes[-1].t_s - t0), 0, twin.rejections, calibration=calibration)
+    result = AnalysisResult(model, round(float(fixes[-1].t_s - t0), 3), 0, twin.rejections, calibration=calibration)
     open_alerts = {}
     for fix in fixes:
         commands = (fix.port_rpm_cmd, fix.stbd_rpm_cmd) if model == "otter" else None

@@ -74,12 +74,21 @@ class KinematicModel:
 
 class OtterModel:
     """Command-aware (DESIGN 3.3): x = (N, E, U, psi, r), u = (T_port, T_stbd) from the commanded
-    shaft speeds, theta = (port loss, stbd loss).
+    shaft speeds, theta = (port loss, stbd loss). In continuous time
 
-    U' = (T_port + T_stbd - d_u U + b)/m11,  psi' = r,  r' = (l (T_port - T_stbd) - d_r r - d_rr |r| r)/m33,
-    discretised by Euler over dt; GNSS measures N, E, U (SOG) and psi (COG). b is the learned
-    surge bias (0 for the book hull). Thrust balances drag in steady state, so a weak propeller
-    shows even on a straight line.
+        U' = (T_port + T_stbd - d_u U + b) / m11,   psi' = r,
+        r' = (l (T_port - T_stbd) - d_r r - d_rr |r| r) / m33,
+
+    with b the learned surge bias (0 for the book hull); GNSS measures N, E, U (SOG) and psi (COG).
+    Thrust balances drag in steady state, so a weak propeller shows even on a straight line.
+
+    Discretised over dt without the step-size limit of Euler (explicit Euler on the quadratic
+    yaw damping diverges once |r| > m33 / (dt d_rr): 0.5 rad/s at 5 Hz, 0.1 rad/s at 1 Hz):
+    surge exactly for thrust held over dt, U+ = E_u U + (1 - E_u)(T + b) / d_u with
+    E_u = exp(-d_u dt / m11); yaw by splitting, first the exact solution of the damping alone,
+    r_d = E_r r / (1 + d_rr |r| g) with E_r = exp(-d_r dt / m33) and g = (1 - E_r) / d_r
+    (-> dt / m33 as d_r -> 0; d_r may be negative on a learned hull), then the moment's
+    impulse dt l (T_port - T_stbd) / m33.
     """
 
     name = "otter"
@@ -101,21 +110,25 @@ class OtterModel:
         m11, m33, d_u, d_r, d_rr, lever, bias = hull.T
         speed, course, rate = x[:, 2], x[:, 3], x[:, 4]
         dt_cos, dt_sin = dt_s * np.cos(course), dt_s * np.sin(course)
-        abs_rate = np.abs(rate)
+        e_u = np.exp(-d_u * dt_s / m11)
+        g_u = -np.expm1(-d_u * dt_s / m11) / d_u  # (1 - E_u) / d_u
+        a_r = d_r * dt_s / m33
+        e_r = np.exp(-a_r)
+        small = np.abs(a_r) < 1e-9
+        g_r = np.where(small, dt_s / m33, -np.expm1(-a_r) / np.where(small, 1.0, d_r))
+        denom = 1.0 + d_rr * np.abs(rate) * g_r
         fx = x.copy()
         fx[:, 0] += speed * dt_cos
         fx[:, 1] += speed * dt_sin
-        fx[:, 2] += dt_s * (bias - d_u * speed) / m11
+        fx[:, 2] = e_u * speed + g_u * bias
         fx[:, 3] += dt_s * rate
-        fx[:, 4] -= dt_s * (d_r + d_rr * abs_rate) * rate / m33
+        fx[:, 4] = e_r * rate / denom
         F = np.tile(np.eye(5).ravel(), (len(x), 1))
         F[:, self._F_ENTRIES] = np.stack(
-            (dt_cos, -speed * dt_sin, dt_sin, speed * dt_cos, 1.0 - dt_s * d_u / m11, dt_s,
-             1.0 - dt_s * (d_r + 2.0 * d_rr * abs_rate) / m33),
-            axis=1,
-        )  # fmt: skip
+            (dt_cos, -speed * dt_sin, dt_sin, speed * dt_cos, e_u, dt_s, e_r / denom**2), axis=1
+        )
         B = np.zeros((len(x), 5, 2))
-        B[:, 2, :] = (dt_s / m11)[:, None]
+        B[:, 2, :] = g_u[:, None]
         B[:, 4, 0] = dt_s * lever / m33
         B[:, 4, 1] = -B[:, 4, 0]
         return fx, F.reshape(-1, 5, 5), B
