@@ -88,6 +88,19 @@ class Estimate:
     side_excited: dict[str, bool]  # enough recent excitation to judge that propeller
 
 
+@dataclass(frozen=True, slots=True)
+class PendingFix:
+    """A validated fix on its way through the filter."""
+
+    twin: "Twin"
+    t_s: float
+    y: np.ndarray
+    u: np.ndarray
+    dt_s: float
+    low_speed: bool
+    needs_step: bool  # False on a (re)start: the fix initialises the state instead
+
+
 @dataclass
 class Twin:
     """A single vessel's twin. ``rejections`` counts refused fixes by reason.
@@ -101,10 +114,16 @@ class Twin:
     config: TwinConfig = field(default_factory=TwinConfig)
     rejections: Counter = field(default_factory=Counter)
     resets: int = 0
+    bank: AekfBank | None = None  # shared with other vessels of the same model and tuning
+    theta0: tuple[float, ...] | None = None  # warm start (the last estimate another worker published)
 
     def __post_init__(self) -> None:
-        self.model = MODELS[self.config.model]()
-        self._bank = AekfBank(self.model, self.config.tuning, capacity=1)
+        if self.bank is None:
+            self.bank = AekfBank(MODELS[self.config.model](), self.config.tuning, capacity=1)
+        elif self.bank.model.name != self.config.model or self.bank.config != self.config.tuning:
+            raise ValueError("a shared bank must run this twin's model and tuning")
+        self.model = self.bank.model
+        self._bank = self.bank
         self._inputs = GnssInputEstimator(self.config.inputs)
         self._origin = self.config.origin
         self._slot: int | None = None
@@ -142,6 +161,16 @@ class Twin:
         """Add a fix (receiver time, WGS-84 position, speed and course over ground).
         ``inputs`` overrides the kinematic model's GNSS-derived (a, r); ``commands`` is the
         propulsion command (port, stbd rpm) in force from this fix on."""
+        pending = self.prepare(t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands)
+        if pending.needs_step:
+            result = self._bank.step([self._slot], pending.y[None, :], pending.u[None, :], np.array([pending.dt_s]))
+            return self.finish(pending, result.excited[0], bool(result.frozen[0]), bool(result.reset[0]))
+        return self.finish(pending)
+
+    def prepare(self, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs=None, commands=None) -> "PendingFix":
+        """Validate a fix and turn it into the filter's y, u and dt; raises FixRejected. The
+        caller steps the bank (alone, or with other vessels' fixes: ``Fleet``), then calls
+        ``finish``."""
         try:
             self._validate(t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs)
             if commands is not None:
@@ -159,27 +188,41 @@ class Twin:
         if commands is not None:
             self._set_command(t_s, commands)
         y = np.array([float(north), float(east), sog_mps, derived.course_rad])
-
-        status: Status = "warming_up"
-        excited = np.zeros(self._bank.p, dtype=bool)
+        started = self._slot is None or derived.restarted
         if self._slot is None:
-            self._slot = self._bank.add(y, hull=self._hull_row())
-            self._fixes_since_start, self._t_start = 1, t_s
+            self._slot = self._bank.add(y, theta0=self.theta0, hull=self._hull_row())
         elif derived.restarted:
             self._bank.restart_state(self._slot, y)
+        if started:
             self._fixes_since_start, self._t_start = 1, t_s
         else:
-            result = self._bank.step([self._slot], y[None, :], u[None, :], np.array([t_s - self._t_last]))
             self._fixes_since_start += 1
-            excited = result.excited[0]
-            if result.reset[0]:
-                self.resets += 1
-                self._fixes_since_start, self._t_start = 1, t_s
-                status = "reset"
-            elif self._fixes_since_start >= self.config.warmup_fixes and t_s - self._t_start >= self.config.warmup_s:
-                status = "no_excitation" if result.frozen[0] or derived.low_speed else "ok"
+        dt = t_s - self._t_last if self._t_last is not None else 0.0
         self._t_last = t_s
-        return self._estimate(t_s, status, excited, u, derived.low_speed)
+        return PendingFix(self, t_s, y, u, dt, derived.low_speed, needs_step=not started)
+
+    @property
+    def slot(self) -> int | None:
+        return self._slot
+
+    def release(self) -> None:
+        """Give the vessel's slot back to a shared bank (the vessel moved to another worker)."""
+        if self._slot is not None:
+            self._bank.remove(self._slot)
+            self._slot = None
+
+    def finish(self, pending: "PendingFix", excited=None, frozen: bool = False, reset: bool = False) -> Estimate:
+        """The estimate after the bank has stepped this fix (or without a step, on a start)."""
+        status: Status = "warming_up"
+        if excited is None:
+            excited = np.zeros(self._bank.p, dtype=bool)
+        elif reset:
+            self.resets += 1
+            self._fixes_since_start, self._t_start = 1, pending.t_s
+            status = "reset"
+        elif self._fixes_since_start >= self.config.warmup_fixes and pending.t_s - self._t_start >= self.config.warmup_s:
+            status = "no_excitation" if frozen or pending.low_speed else "ok"
+        return self._estimate(pending.t_s, status, excited, pending.u, pending.low_speed)
 
     def _hull_row(self):
         return self.model.params_row(self.config.hull) if isinstance(self.model, OtterModel) else None

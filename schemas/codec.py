@@ -1,0 +1,59 @@
+"""Encoding on the wire: JSON or MessagePack, named by the Zenoh sample's encoding.
+
+Publishers set the encoding (``application/json`` or ``application/msgpack``); decoders honour
+it. A payload that does not decode, or does not fit its Struct, raises ``DecodeError`` with a
+counted reason; values are then checked at the edge by the services (ranges, NaN, order).
+"""
+
+import math
+
+import msgspec
+
+JSON = "application/json"
+MSGPACK = "application/msgpack"
+ENCODINGS = (JSON, MSGPACK)
+
+_json_encoder = msgspec.json.Encoder()
+_msgpack_encoder = msgspec.msgpack.Encoder()
+_decoders: dict[tuple[str, type], object] = {}
+
+
+class DecodeError(ValueError):
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+def encode(message: msgspec.Struct, encoding: str = JSON) -> bytes:
+    if encoding == JSON:
+        return _json_encoder.encode(message)
+    if encoding == MSGPACK:
+        return _msgpack_encoder.encode(message)
+    raise ValueError(f"unknown encoding {encoding!r}; use {' or '.join(ENCODINGS)}")
+
+
+def _decoder(encoding: str, kind: type):
+    key = (encoding, kind)
+    if key not in _decoders:
+        module = msgspec.json if encoding == JSON else msgspec.msgpack
+        _decoders[key] = module.Decoder(kind)
+    return _decoders[key]
+
+
+def decode(payload: bytes, encoding: str, kind: type):
+    """bytes -> Struct. Zenoh reports encodings as e.g. 'application/json' (maybe with a
+    ';schema' suffix); an empty or unknown one is refused rather than guessed."""
+    base = (encoding or "").split(";", 1)[0]
+    if base not in ENCODINGS:
+        raise DecodeError("bad_encoding", f"encoding {encoding!r} is neither {JSON} nor {MSGPACK}")
+    try:
+        return _decoder(base, kind).decode(payload)
+    except msgspec.ValidationError as error:
+        raise DecodeError("wrong_schema", str(error)) from None
+    except msgspec.DecodeError as error:
+        raise DecodeError("undecodable", str(error)) from None
+
+
+def finite_fields(message: msgspec.Struct) -> bool:
+    """Every float field is finite (JSON cannot carry NaN, MessagePack can)."""
+    return all(not isinstance(v, float) or math.isfinite(v) for v in msgspec.structs.astuple(message))
