@@ -1,0 +1,218 @@
+"""The estimator's logic, free of Zenoh: messages in, messages out.
+
+``ingest_*`` take one raw sample (key, payload, encoding, arrival wall time), decode and check
+it at the edge and queue what is accepted; every refusal is counted by reason in that vessel's
+health. ``step`` runs every queued fix through one batched ``Fleet`` and returns the
+FaultEstimate and VesselHealth messages that are due (one per vessel per ``publish_period_s``
+of vessel time). Only vessels this worker owns (rendezvous over the live workers) are kept.
+"""
+
+import collections
+import math
+from dataclasses import dataclass, field
+
+from schemas.codec import DecodeError, decode, finite_fields
+from schemas.keys import BadKey, parse_vessel_key
+from schemas.messages import FaultEstimate, GnssFix, GnssQuality, LinkHealth, PropulsionCommand, VesselHealth
+from services.estimator.hulls import HullStore
+from services.estimator.rendezvous import owner
+from services.twin.fleet import Fleet
+from services.twin.isolation import split_losses
+from services.twin.twin import FixRejected, TwinConfig
+
+RATE_WINDOW_S = 10.0
+
+
+@dataclass
+class VesselState:
+    model: str = "kinematic"
+    hull: str = "book"
+    rejected: collections.Counter = field(default_factory=collections.Counter)
+    fixes: int = 0
+    last_seq: int | None = None
+    lost_by_seq: int = 0
+    last_fix_wall_s: float | None = None
+    latency_s: float | None = None
+    fix_times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=512))
+    gnss: GnssQuality = GnssQuality()
+    next_publish_s: float = -math.inf
+    estimate: object = None  # the twin's latest Estimate
+    dirty: bool = False  # something to report (a rejection, say) since the last health
+    last_health_wall_s: float = -math.inf
+
+
+class EstimatorCore:
+    def __init__(self, worker: str, hulls: HullStore | None = None, publish_period_s: float = 1.0) -> None:
+        self.worker = worker
+        self.hulls = hulls or HullStore(None)
+        self.publish_period_s = publish_period_s
+        self.workers: set[str] = {worker}
+        self.fleet = Fleet()
+        self.vessels: dict[str, VesselState] = {}
+        self.bad_keys = collections.Counter()  # samples whose key names no valid vessel
+        self.last_published: dict[str, FaultEstimate] = {}  # any worker's, for warm starts
+        self._queue: list[tuple[str, dict]] = []
+        self.processed_fixes = 0
+
+    # --- membership -------------------------------------------------------------------
+    def owns(self, vessel: str) -> bool:
+        return owner(vessel, self.workers) == self.worker
+
+    def set_workers(self, workers) -> list[str]:
+        """New live membership; returns the vessels handed over (their twins are dropped)."""
+        self.workers = set(workers) | {self.worker}
+        gone = [v for v in self.vessels if not self.owns(v)]
+        for vessel in gone:
+            self.fleet.remove(vessel)
+            del self.vessels[vessel]
+        return gone
+
+    # --- edge -------------------------------------------------------------------------
+    def _vessel(self, key: str, topic: str) -> str | None:
+        try:
+            vessel, got = parse_vessel_key(key)
+        except BadKey as bad:
+            self.bad_keys[bad.reason] += 1
+            return None
+        if got != topic or not self.owns(vessel):
+            return None
+        if vessel not in self.vessels:
+            self.vessels[vessel] = VesselState()
+        return vessel
+
+    def _decode(self, vessel: str, payload: bytes, encoding: str, kind: type):
+        state = self.vessels[vessel]
+        try:
+            message = decode(payload, encoding, kind)
+        except DecodeError as error:
+            state.rejected[error.reason] += 1
+            state.dirty = True
+            return None
+        if not finite_fields(message):
+            state.rejected["non_finite"] += 1
+            state.dirty = True
+            return None
+        return message
+
+    def ingest_fault(self, key: str, payload: bytes, encoding: str) -> None:
+        """Another worker's (or our own) published estimate: the warm start if we take over."""
+        try:
+            vessel, _ = parse_vessel_key(key)
+            self.last_published[vessel] = decode(payload, encoding, FaultEstimate)
+        except (BadKey, DecodeError):
+            pass  # not ours to judge: the aggregator counts what it cannot read
+
+    def ingest_command(self, key: str, payload: bytes, encoding: str) -> None:
+        vessel = self._vessel(key, "propulsion")
+        if vessel is None:
+            return
+        cmd = self._decode(vessel, payload, encoding, PropulsionCommand)
+        if cmd is None:
+            return
+        state = self.vessels[vessel]
+        if state.model != "otter":  # commands arrive: the command-aware twin takes over
+            state.model = "otter"
+            self.fleet.remove(vessel)
+        twin = self._twin(vessel)
+        try:
+            twin.command(cmd.t_s, cmd.port_rpm_cmd, cmd.stbd_rpm_cmd)
+        except FixRejected:
+            state.dirty = True  # counted in the twin's rejections
+
+    def ingest_fix(self, key: str, payload: bytes, encoding: str, wall_s: float) -> None:
+        vessel = self._vessel(key, "gnss")
+        if vessel is None:
+            return
+        fix = self._decode(vessel, payload, encoding, GnssFix)
+        if fix is None:
+            return
+        state = self.vessels[vessel]
+        latency = wall_s - fix.t_s  # meaningful only when the vessel's clock and ours agree
+        state.latency_s = latency if -5.0 < latency < 3600.0 else None
+        state.last_fix_wall_s = wall_s
+        if fix.seq is not None:
+            if state.last_seq is not None and fix.seq > state.last_seq + 1:
+                state.lost_by_seq += fix.seq - state.last_seq - 1
+            state.last_seq = max(fix.seq, state.last_seq if state.last_seq is not None else fix.seq)
+        state.gnss = GnssQuality(fix=fix.fix, hdop=fix.hdop, sats=fix.sats)
+        self._twin(vessel)
+        self._queue.append((vessel, {"t_s": fix.t_s, "lat_deg": fix.lat_deg, "lon_deg": fix.lon_deg,
+                                     "sog_mps": fix.sog_mps, "cog_deg": fix.cog_deg}))  # fmt: skip
+
+    def _twin(self, vessel: str):
+        twin = self.fleet.twins.get(vessel)
+        if twin is not None:
+            return twin
+        state = self.vessels[vessel]
+        hull, state.hull = self.hulls.lookup(vessel) if state.model == "otter" else (TwinConfig().hull, "book")
+        last = self.last_published.get(vessel)
+        theta0 = None
+        if last is not None and last.model == state.model:
+            theta0 = (last.port_loss, last.stbd_loss) if state.model == "otter" else (last.theta_a, last.theta_r)
+        return self.fleet.add(vessel, TwinConfig(model=state.model, hull=hull), theta0=theta0)
+
+    # --- work -------------------------------------------------------------------------
+    def step(self, wall_s: float) -> list[tuple[str, object]]:
+        """Run the queued fixes; returns [(vessel, FaultEstimate | VesselHealth)] now due: an
+        estimate and health per publish period of vessel time, and health alone (at most once
+        a period of wall time) for a vessel with only rejections to report."""
+        queue, self._queue = self._queue, []
+        for vessel, result in self.fleet.feed([(v, kw) for v, kw in queue if v in self.fleet.twins]):
+            state = self.vessels[vessel]
+            state.dirty = True
+            if isinstance(result, FixRejected):
+                continue  # counted in the twin's rejections
+            self.processed_fixes += 1
+            state.fixes += 1
+            state.fix_times.append(result.t_s)
+            state.estimate = result
+        out = []
+        for vessel, state in self.vessels.items():
+            est = state.estimate
+            due = est is not None and est.t_s >= state.next_publish_s
+            if due:
+                state.next_publish_s = est.t_s + self.publish_period_s
+                out.append((vessel, self.fault_message(vessel)))
+            if due or (state.dirty and wall_s - state.last_health_wall_s >= self.publish_period_s):
+                out.append((vessel, self.health_message(vessel, wall_s)))
+                state.dirty, state.last_health_wall_s = False, wall_s
+        return out
+
+    def fault_message(self, vessel: str) -> FaultEstimate:
+        state, est = self.vessels[vessel], self.vessels[vessel].estimate
+        split = split_losses(est.loss["port"], est.loss["stbd"])
+        excitation = self.fleet.twins[vessel].side_excitation()
+        return FaultEstimate(
+            t_s=est.t_s, vessel=vessel, model=est.model, status=est.status,
+            port_loss=est.loss["port"], stbd_loss=est.loss["stbd"],
+            port_loss_std=est.loss_std["port"], stbd_loss_std=est.loss_std["stbd"],
+            common_loss=split.common, port_one_sided=split.port, stbd_one_sided=split.stbd,
+            port_excited=est.side_excited["port"], stbd_excited=est.side_excited["stbd"],
+            port_excitation=excitation["port"], stbd_excitation=excitation["stbd"],
+            theta_a=est.theta.get("theta_a"), theta_r=est.theta.get("theta_r"),
+            state=est.state, hull=state.hull, worker=self.worker, fixes=state.fixes,
+        )  # fmt: skip
+
+    def health_message(self, vessel: str, wall_s: float | None) -> VesselHealth:
+        state = self.vessels[vessel]
+        twin = self.fleet.twins.get(vessel)
+        rejected = collections.Counter(state.rejected)
+        if twin is not None:
+            rejected.update(twin.rejections)
+        times = state.fix_times
+        recent = [t for t in times if times and t >= times[-1] - RATE_WINDOW_S]
+        rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
+        est = state.estimate
+        age = None if state.last_fix_wall_s is None or wall_s is None else max(0.0, wall_s - state.last_fix_wall_s)
+        return VesselHealth(
+            t_s=est.t_s if est is not None else 0.0,
+            vessel=vessel,
+            link=LinkHealth(last_fix_age_s=age, fix_rate_hz=rate, fixes=state.fixes, lost_by_seq=state.lost_by_seq, latency_s=state.latency_s),
+            gnss=state.gnss,
+            estimator_status=est.status if est is not None else "warming_up",
+            model=state.model,  # type: ignore[arg-type]
+            hull=state.hull,  # type: ignore[arg-type]
+            resets=twin.resets if twin is not None else 0,
+            rejected=dict(rejected),
+            worker=self.worker,
+        )

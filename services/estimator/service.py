@@ -1,0 +1,73 @@
+"""The estimator's Zenoh shell: subscribe, hand samples to the core, publish what it returns.
+
+Samples are received with FifoChannel handlers and worked off in this loop, never inside a
+Zenoh callback (a slow callback stalls every subscriber of its session, DESIGN 6).
+"""
+
+import logging
+import time
+
+import zenoh
+
+from schemas.codec import JSON, encode
+from schemas.keys import WORKERS, BadKey, all_vessels, parse_worker_key, vessel_key, worker_key
+from schemas.messages import FaultEstimate
+from services.estimator.core import EstimatorCore
+
+log = logging.getLogger("propwatch.estimator")
+
+MEMBERSHIP_SETTLE_S = 0.5  # hear the other workers before claiming any vessel
+DRAIN_LIMIT = 20000  # samples per channel per turn, so no channel starves the others
+
+
+def _drain(channel, limit: int = DRAIN_LIMIT):
+    for _ in range(limit):
+        sample = channel.try_recv()
+        if sample is None:
+            return
+        yield sample
+
+
+def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: float = 0.01, encoding: str = JSON) -> None:
+    fifo = zenoh.handlers.FifoChannel
+    gnss = session.declare_subscriber(all_vessels("gnss"), fifo(200000))
+    commands = session.declare_subscriber(all_vessels("propulsion"), fifo(200000))
+    faults = session.declare_subscriber(all_vessels("fault"), fifo(50000))
+    members = session.liveliness().declare_subscriber(f"{WORKERS}/*", fifo(1000), history=True)
+    token = session.liveliness().declare_token(worker_key(core.worker))
+    live = {core.worker}
+    settle_until = time.monotonic() + MEMBERSHIP_SETTLE_S
+    log.info("estimator %s up", core.worker)
+    try:
+        while not stop.is_set():
+            busy = False
+            for sample in _drain(members):
+                try:
+                    worker = parse_worker_key(sample.key_expr)
+                except BadKey:
+                    continue
+                (live.add if sample.kind == zenoh.SampleKind.PUT else live.discard)(worker)
+                moved = core.set_workers(live)
+                log.info("workers now %s; handed over %d vessels", sorted(core.workers), len(moved))
+            if time.monotonic() < settle_until:
+                stop.wait(poll_s)
+                continue
+            for sample in _drain(faults):
+                core.ingest_fault(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
+            for sample in _drain(commands):
+                busy = True
+                core.ingest_command(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
+            now = time.time()
+            for sample in _drain(gnss):
+                busy = True
+                core.ingest_fix(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
+            for vessel, message in core.step(time.time()):
+                topic = "fault" if isinstance(message, FaultEstimate) else "health"
+                session.put(vessel_key(vessel, topic), encode(message, encoding), encoding=zenoh.Encoding(encoding))
+            if not busy:
+                stop.wait(poll_s)
+    finally:
+        token.undeclare()
+        for sub in (gnss, commands, faults, members):
+            sub.undeclare()
+        log.info("estimator %s down after %d fixes", core.worker, core.processed_fixes)

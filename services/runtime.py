@@ -1,0 +1,98 @@
+"""What every service shell shares: its Zenoh config, logging, settings and a clean stop.
+
+Endpoints, mode and security always come from a Zenoh json5 file (``--zenoh-config``); without
+one a service joins a router on ``--connect`` (loopback by default) with multicast scouting off.
+Settings: a TOML file's table for the service, then PROPWATCH_* environment variables, then
+command-line flags (flags win).
+"""
+
+import json
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+import tomllib
+
+import zenoh
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+def zenoh_config(path: str | None = None, connect: list[str] | None = None, listen: list[str] | None = None, mode: str = "client") -> zenoh.Config:
+    """The session config: the json5 file when given, else a loopback default."""
+    if path:
+        return zenoh.Config.from_file(path)
+    config = {"mode": mode, "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
+    if connect is not None:
+        config["connect"] = {"endpoints": connect}
+    elif mode == "client":
+        config["connect"] = {"endpoints": [DEFAULT_ROUTER]}
+    if listen:
+        config["listen"] = {"endpoints": listen}
+    return zenoh.Config.from_json5(json.dumps(config))
+
+
+def free_tcp_endpoint() -> str:
+    """A loopback endpoint nobody listens on (for an embedded router)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+class JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return json.dumps({"t": record.created, "level": record.levelname, "logger": record.name, "msg": record.getMessage()})
+
+
+def setup_logging(fmt: str = "text", level: str = "INFO") -> None:
+    handler = logging.StreamHandler()
+    handler.setFormatter(JsonFormatter() if fmt == "json" else logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (the main thread then closes its session)."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def load_settings(service: str, defaults: dict, toml_path: str | None, flags: dict) -> dict:
+    """defaults < [service] table of the TOML file < PROPWATCH_<KEY> env vars < flags (not None)."""
+    settings = dict(defaults)
+    if toml_path:
+        with open(toml_path, "rb") as f:
+            table = tomllib.load(f).get(service, {})
+        unknown = set(table) - set(defaults)
+        if unknown:
+            raise ValueError(f"{toml_path}: unknown [{service}] settings: {', '.join(sorted(unknown))}")
+        settings.update(table)
+    for key, default in defaults.items():
+        env = os.environ.get(f"PROPWATCH_{key.upper()}")
+        if env is not None:
+            settings[key] = type(default)(env) if default is not None else env
+    settings.update({k: v for k, v in flags.items() if v is not None and k in defaults})
+    return settings
+
+
+class BurstLog:
+    """Logs a repeated problem once per burst (then how many followed), not once per message."""
+
+    def __init__(self, logger: logging.Logger, quiet_s: float = 10.0) -> None:
+        self.logger, self.quiet_s = logger, quiet_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, key: str, message: str) -> None:
+        now = time.monotonic()
+        if now - self._last.get(key, -1e18) >= self.quiet_s:
+            extra = self._suppressed.pop(key, 0)
+            self.logger.warning(message + (f" (and {extra} more since the last report)" if extra else ""))
+            self._last[key] = now
+        else:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
