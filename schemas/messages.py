@@ -12,7 +12,7 @@ import msgspec
 
 FixKind = Literal["none", "gps", "dgps", "rtk_float", "rtk_fixed"]
 Side = Literal["port", "stbd"]
-AlertKind = Literal["propeller_loss", "propulsion_efficiency", "link_lost", "gnss_degraded", "estimator_reset", "stale"]
+AlertKind = Literal["propeller_loss", "propulsion_efficiency", "link_lost", "gnss_degraded", "estimator_reset"]
 AlertLevel = Literal["warning", "critical"]
 AlertState = Literal["pending", "firing", "resolved", "stale"]
 EstimatorStatus = Literal["warming_up", "ok", "no_excitation", "reset"]
@@ -101,7 +101,9 @@ class VesselHealth(msgspec.Struct, frozen=True, kw_only=True):
 
 
 class Alert(msgspec.Struct, frozen=True, kw_only=True):
-    """fleet/<v>/alert: one transition of one (vessel, kind, side, level)."""
+    """fleet/<v>/alert: one transition of one (vessel, kind, side, level). ``stale`` is the
+    state of a firing alert suspended while its vessel is offline (and of the link_lost warning
+    that says the vessel went quiet); it never resolves an alert."""
 
     alert_id: str  # "<vessel>/<kind>/<side or ->/<level>": dedup key
     vessel: str

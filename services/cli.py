@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from services import offline
+from services import commands, demo, offline
 from services.twin.aekf import AekfConfig
 from services.twin.papersim import FAULT_TRUE, run_paper_sim, settle_times
 
@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_reproduce(sub)
     offline.add_parsers(sub)
+    commands.add_parsers(sub)
+    demo.add_parser(sub)
     return parser
 
 

@@ -19,22 +19,7 @@ from services.twin.simulator import LOG_COLUMNS, GnssModel, SimConfig, simulate
 
 def add_parsers(sub) -> None:
     sim = sub.add_parser("simulate", help="simulate an Otter run and write its GNSS + command log")
-    sim.add_argument("--scenario", choices=sorted(SCENARIOS), default="straight")
-    sim.add_argument("--waypoints", help="CSV with north_m,east_m (overrides --scenario)")
-    sim.add_argument("--duration", type=float, default=600.0, help="seconds")
-    sim.add_argument("--speed", type=float, default=1.5, help="speed set-point, m/s")
-    sim.add_argument("--fault", action="append", default=[], type=parse_fault, help="e.g. port:0.3@60, stbd:ramp:0.4@30-90, port:pulse:0.5@60-120/10, stbd:dead@60")
-    sim.add_argument("--current", type=_parse_current, default=Current(), help="SPEED@TOWARDS_DEG, e.g. 0.3@120")
-    sim.add_argument("--plant", help="TOML of the plant's parameters (OtterPlantParams), to simulate a hull unlike the book")
-    sim.add_argument("--rate", type=float, default=5.0, help="GNSS rate, Hz")
-    gnss = GnssModel()
-    sim.add_argument("--pos-sigma", type=float, default=gnss.position_sigma_m, help="white position noise, m")
-    sim.add_argument("--sog-sigma", type=float, default=gnss.sog_sigma_mps, help="SOG noise, m/s")
-    sim.add_argument("--cog-sigma", type=float, default=gnss.cog_sigma_deg, help="COG noise, deg")
-    sim.add_argument("--random-walk", type=float, default=0.0, help="position random walk, m/sqrt(s)")
-    sim.add_argument("--dropout", type=float, default=0.0, help="probability a fix is lost")
-    sim.add_argument("--jitter", type=float, default=0.0, help="timestamp jitter sigma, s")
-    sim.add_argument("--seed", type=int, default=0)
+    add_sim_options(sim)
     sim.add_argument("--out", required=True, help="CSV file to write")
     sim.set_defaults(run=run_simulate)
 
@@ -57,6 +42,48 @@ def add_parsers(sub) -> None:
     ana.set_defaults(run=run_analyze)
 
 
+def add_sim_options(sim) -> None:
+    """The simulator's options (shared by `simulate` and `vessel --source sim:`)."""
+    sim.add_argument("--scenario", choices=sorted(SCENARIOS), default="straight")
+    sim.add_argument("--waypoints", help="CSV with north_m,east_m (overrides --scenario)")
+    sim.add_argument("--duration", type=float, default=600.0, help="seconds")
+    sim.add_argument("--speed-mps", type=float, default=1.5, help="speed set-point, m/s")
+    sim.add_argument("--fault", action="append", default=[], type=parse_fault, help="e.g. port:0.3@60, stbd:ramp:0.4@30-90, port:pulse:0.5@60-120/10, stbd:dead@60")
+    sim.add_argument("--current", type=_parse_current, default=Current(), help="SPEED@TOWARDS_DEG, e.g. 0.3@120")
+    sim.add_argument("--plant", help="TOML of the plant's parameters (OtterPlantParams), to simulate a hull unlike the book")
+    sim.add_argument("--rate", type=float, default=5.0, help="GNSS rate, Hz")
+    gnss = GnssModel()
+    sim.add_argument("--pos-sigma", type=float, default=gnss.position_sigma_m, help="white position noise, m")
+    sim.add_argument("--sog-sigma", type=float, default=gnss.sog_sigma_mps, help="SOG noise, m/s")
+    sim.add_argument("--cog-sigma", type=float, default=gnss.cog_sigma_deg, help="COG noise, deg")
+    sim.add_argument("--random-walk", type=float, default=0.0, help="position random walk, m/sqrt(s)")
+    sim.add_argument("--dropout", type=float, default=0.0, help="probability a fix is lost")
+    sim.add_argument("--jitter", type=float, default=0.0, help="timestamp jitter sigma, s")
+    sim.add_argument("--seed", type=int, default=0)
+
+
+def sim_config(args) -> SimConfig:
+    waypoints = waypoints_from_csv(Path(args.waypoints).read_text()) if args.waypoints else SCENARIOS[args.scenario]()
+    return SimConfig(
+        waypoints=waypoints,
+        duration_s=args.duration,
+        speed_mps=args.speed_mps,
+        faults=args.fault,
+        current=args.current,
+        plant=_hull(args.plant, OtterPlantParams),
+        gnss=GnssModel(
+            rate_hz=args.rate,
+            position_sigma_m=args.pos_sigma,
+            sog_sigma_mps=args.sog_sigma,
+            cog_sigma_deg=args.cog_sigma,
+            random_walk_m_per_sqrt_s=args.random_walk,
+            dropout_probability=args.dropout,
+            time_jitter_s=args.jitter,
+        ),
+        seed=args.seed,
+    )
+
+
 def _parse_current(text: str) -> Current:
     try:
         speed, towards = (float(v) for v in text.split("@"))
@@ -72,25 +99,7 @@ def _hull(path: str | None, kind=OtterParams):
 
 
 def run_simulate(args) -> int:
-    waypoints = waypoints_from_csv(Path(args.waypoints).read_text()) if args.waypoints else SCENARIOS[args.scenario]()
-    config = SimConfig(
-        waypoints=waypoints,
-        duration_s=args.duration,
-        speed_mps=args.speed,
-        faults=args.fault,
-        current=args.current,
-        plant=_hull(args.plant, OtterPlantParams),
-        gnss=GnssModel(
-            rate_hz=args.rate,
-            position_sigma_m=args.pos_sigma,
-            sog_sigma_mps=args.sog_sigma,
-            cog_sigma_deg=args.cog_sigma,
-            random_walk_m_per_sqrt_s=args.random_walk,
-            dropout_probability=args.dropout,
-            time_jitter_s=args.jitter,
-        ),
-        seed=args.seed,
-    )
+    config = sim_config(args)
     log = simulate(config)
     with open(args.out, "w", newline="") as f:
         writer = csv.writer(f)

@@ -51,6 +51,11 @@ class AlertTracker:
         self.state: State = "ok"
         self._since: float | None = None  # start of the pending or clearing condition
 
+    def restore(self, state: State, since_s: float) -> None:
+        """Take up a state from the journal (a restarted aggregator)."""
+        self.state = state
+        self._since = since_s if state == "pending" else None
+
     def update(self, t_s: float, value: float, excited: bool) -> Transition | None:
         rule = self.rule
         if not excited:

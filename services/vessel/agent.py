@@ -16,8 +16,9 @@ from schemas.messages import GnssFix
 log = logging.getLogger("propwatch.vessel")
 
 
-def run_vessel(session: zenoh.Session, vessel: str, messages, stop, speed: float = 1.0, encoding: str = JSON) -> int:
-    """Publish until the source ends or ``stop`` is set; speed 0 = as fast as possible.
+def run_vessel(session: zenoh.Session, vessel: str, messages, stop, speed: float = 1.0, encoding: str = JSON, linger: bool = False) -> int:
+    """Publish until the source ends or ``stop`` is set; speed 0 = as fast as possible. With
+    ``linger`` the vessel stays alive (its token declared) after its last message, until stop.
     Returns the number of fixes sent."""
     check_vessel_id(vessel)
     token = session.liveliness().declare_token(vessel_key(vessel, "alive"))
@@ -36,6 +37,8 @@ def run_vessel(session: zenoh.Session, vessel: str, messages, stop, speed: float
                     break
             (gnss if isinstance(message, GnssFix) else propulsion).put(encode(message, encoding))
             sent += isinstance(message, GnssFix)
+        if linger:
+            stop.wait()
     finally:
         for entity in (gnss, propulsion, token):
             entity.undeclare()

@@ -1,0 +1,199 @@
+"""The aggregator's logic, free of Zenoh (DESIGN 4).
+
+- propeller_loss (per side, on the one-sided part) and propulsion_efficiency (the common part),
+  warning and critical, with the same rule as `propwatch analyze`, on vessel time, only with
+  enough excitation;
+- gnss_degraded (no fix, or HDOP above a limit, held for_s) and estimator_reset (the estimator
+  reset the vessel's filter) from health;
+- link: a vessel with no fix for stale_s wall seconds, or whose liveliness token went away, is
+  STALE: a link_lost warning in state ``stale``, and every alert of it that was firing is
+  suspended (state ``stale``, never resolved by it); after link_lost_s it is a link_lost
+  critical. While stale, nothing else is raised for the vessel. When fixes come back both clear
+  and the suspended alerts resume.
+Every transition is appended to the journal before it is returned for publishing; on start the
+journal's active alerts are restored, so a restart raises nothing twice.
+"""
+
+from dataclasses import dataclass, field
+
+from schemas.messages import Alert, FaultEstimate, FleetStatus, VesselHealth, VesselStatus
+from services.aggregator.journal import Journal
+from services.twin.alerting import AlertRule, AlertTracker, default_rules
+
+HDOP_DEGRADED = 5.0
+
+
+def alert_id(vessel: str, kind: str, side: str | None, level: str) -> str:
+    return f"{vessel}/{kind}/{side or '-'}/{level}"
+
+
+@dataclass
+class VesselView:
+    last_fix_wall_s: float | None = None
+    alive: bool | None = None  # liveliness token seen / gone
+    stale: bool = False
+    link_lost: bool = False
+    estimate: FaultEstimate | None = None
+    resets: int = 0
+    reset_fired_t_s: float | None = None
+    trackers: dict[str, AlertTracker] = field(default_factory=dict)
+
+
+class AggregatorCore:
+    def __init__(self, journal: Journal, rules: list[AlertRule] | None = None, stale_s: float = 10.0,
+                 link_lost_s: float = 60.0, clear_s: float = 10.0, silenced=()) -> None:  # fmt: skip
+        self.journal = journal
+        self.rules = rules or default_rules()
+        self.stale_s, self.link_lost_s, self.clear_s = stale_s, link_lost_s, clear_s
+        self.silenced = set(silenced)
+        self.vessels: dict[str, VesselView] = {}
+        self.active: dict[str, Alert] = {a.alert_id: a for a in journal.active()}
+        for alert in self.active.values():
+            self._restore(alert)
+
+    def _view(self, vessel: str) -> VesselView:
+        if vessel not in self.vessels:
+            view = self.vessels[vessel] = VesselView()
+            rules = self.rules + [AlertRule("gnss_degraded", None, "warning", 0.5, clear_s=self.clear_s, hysteresis=0.0)]
+            for rule in rules:
+                view.trackers[alert_id(vessel, rule.kind, rule.side, rule.level)] = AlertTracker(rule)
+        return self.vessels[vessel]
+
+    def _restore(self, alert: Alert) -> None:
+        view = self._view(alert.vessel)
+        tracker = view.trackers.get(alert.alert_id)
+        if tracker is not None:
+            tracker.restore("firing" if alert.state == "stale" else alert.state, alert.since_s)
+        elif alert.kind == "link_lost":
+            view.stale = True
+            view.link_lost = alert.level == "critical" or view.link_lost
+        elif alert.kind == "estimator_reset":
+            view.reset_fired_t_s = alert.t_s
+
+    def _emit(self, vessel, kind, side, level, state, value, threshold, t_s, since_s, wall_s) -> Alert:
+        alert = Alert(alert_id=alert_id(vessel, kind, side, level), vessel=vessel, kind=kind, side=side, level=level,
+                      state=state, value=float(value), threshold=float(threshold), t_s=float(t_s),
+                      since_s=float(since_s), silenced=vessel in self.silenced)  # fmt: skip
+        self.journal.append(alert, wall_s)  # before anyone hears of it
+        if state == "resolved":
+            self.active.pop(alert.alert_id, None)
+        else:
+            self.active[alert.alert_id] = alert
+        return alert
+
+    # --- inputs -----------------------------------------------------------------------
+    def on_fix_arrival(self, vessel: str, wall_s: float) -> list[Alert]:
+        view = self._view(vessel)
+        view.last_fix_wall_s = wall_s
+        return self._back_online(vessel, view, wall_s) if view.stale else []
+
+    def on_alive(self, vessel: str, alive: bool, wall_s: float) -> list[Alert]:
+        view = self._view(vessel)
+        view.alive = alive
+        if not alive and not view.stale:
+            return self._go_stale(vessel, view, wall_s)
+        return []
+
+    def on_fault(self, est: FaultEstimate, wall_s: float) -> list[Alert]:
+        view = self._view(est.vessel)
+        view.estimate = est
+        if view.stale:  # offline: its other alerts are inhibited
+            return []
+        out = []
+        for tracker in view.trackers.values():
+            rule = tracker.rule
+            if rule.kind == "propeller_loss":
+                value = est.port_one_sided if rule.side == "port" else est.stbd_one_sided
+                excited = est.port_excited if rule.side == "port" else est.stbd_excited
+            elif rule.kind == "propulsion_efficiency":
+                value, excited = est.common_loss, est.port_excited and est.stbd_excited
+            else:
+                continue
+            out += self._track(est.vessel, tracker, est.t_s, value, excited, wall_s)
+        return out
+
+    def on_health(self, health: VesselHealth, wall_s: float) -> list[Alert]:
+        view = self._view(health.vessel)
+        if view.stale:
+            return []
+        out = []
+        degraded = health.gnss.fix == "none" or (health.gnss.hdop is not None and health.gnss.hdop > HDOP_DEGRADED)
+        tracker = view.trackers[alert_id(health.vessel, "gnss_degraded", None, "warning")]
+        out += self._track(health.vessel, tracker, health.t_s, 1.0 if degraded else 0.0, True, wall_s)
+        if health.resets > view.resets:
+            view.reset_fired_t_s = health.t_s
+            out.append(self._emit(health.vessel, "estimator_reset", None, "warning", "firing", health.resets, 1, health.t_s, health.t_s, wall_s))
+        elif view.reset_fired_t_s is not None and health.t_s - view.reset_fired_t_s >= self.clear_s:
+            out.append(self._emit(health.vessel, "estimator_reset", None, "warning", "resolved", health.resets, 1, health.t_s, view.reset_fired_t_s, wall_s))
+            view.reset_fired_t_s = None
+        view.resets = health.resets
+        return out
+
+    def tick(self, wall_s: float) -> list[Alert]:
+        """Staleness and link loss, on wall time."""
+        out = []
+        for vessel, view in self.vessels.items():
+            if view.last_fix_wall_s is None:
+                continue
+            quiet = wall_s - view.last_fix_wall_s
+            if not view.stale and quiet >= self.stale_s:
+                out += self._go_stale(vessel, view, wall_s)
+            if view.stale and not view.link_lost and quiet >= self.link_lost_s:
+                view.link_lost = True
+                out.append(self._emit(vessel, "link_lost", None, "critical", "firing", quiet, self.link_lost_s, self._vessel_t(view), self._vessel_t(view), wall_s))
+        return out
+
+    # --- transitions ------------------------------------------------------------------
+    def _track(self, vessel, tracker, t_s, value, excited, wall_s) -> list[Alert]:
+        was = tracker.state
+        transition = tracker.update(t_s, value, excited)
+        if transition is None:
+            return []
+        rule = tracker.rule
+        state = "resolved" if transition.state == "ok" and was == "pending" else transition.state
+        if state == "ok":
+            return []
+        return [self._emit(vessel, rule.kind, rule.side, rule.level, state, transition.value, rule.threshold, transition.t_s, transition.since_s, wall_s)]
+
+    @staticmethod
+    def _vessel_t(view: VesselView) -> float:
+        return view.estimate.t_s if view.estimate is not None else 0.0
+
+    def _go_stale(self, vessel, view, wall_s) -> list[Alert]:
+        view.stale = True
+        t = self._vessel_t(view)
+        out = [self._emit(vessel, "link_lost", None, "warning", "stale", wall_s - (view.last_fix_wall_s or wall_s), self.stale_s, t, t, wall_s)]
+        for aid, tracker in view.trackers.items():
+            if tracker.state == "firing":  # suspended, not resolved
+                alert = self.active[aid]
+                out.append(self._emit(vessel, alert.kind, alert.side, alert.level, "stale", alert.value, alert.threshold, t, alert.since_s, wall_s))
+        return out
+
+    def _back_online(self, vessel, view, wall_s) -> list[Alert]:
+        view.stale = False
+        t = self._vessel_t(view)
+        out = []
+        for level in ("warning", "critical"):
+            aid = alert_id(vessel, "link_lost", None, level)
+            if aid in self.active:
+                out.append(self._emit(vessel, "link_lost", None, level, "resolved", 0.0, self.stale_s, t, self.active[aid].since_s, wall_s))
+        view.link_lost = False
+        for aid, tracker in view.trackers.items():
+            if tracker.state == "firing" and self.active.get(aid) and self.active[aid].state == "stale":
+                alert = self.active[aid]  # resumes as it was: the same alert, not a new one
+                out.append(self._emit(vessel, alert.kind, alert.side, alert.level, "firing", alert.value, alert.threshold, t, alert.since_s, wall_s))
+        return out
+
+    # --- status -----------------------------------------------------------------------
+    def status(self, wall_s: float, vessel: str | None = None) -> FleetStatus:
+        vessels = []
+        for name in sorted(self.vessels if vessel is None else [v for v in [vessel] if v in self.vessels]):
+            view, est = self.vessels[name], self.vessels[name].estimate
+            vessels.append(VesselStatus(
+                vessel=name, t_s=est.t_s if est else None, stale=view.stale,
+                status=est.status if est else None, model=est.model if est else None,
+                port_loss=est.port_loss if est else None, stbd_loss=est.stbd_loss if est else None,
+                alerts=[a for a in self.active.values() if a.vessel == name],
+            ))  # fmt: skip
+        return FleetStatus(wall_time_s=wall_s, vessels=vessels)
+

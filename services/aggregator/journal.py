@@ -1,0 +1,59 @@
+"""The alert journal: every transition appended to SQLite (WAL, synchronous FULL) before it is
+published, so a restarted aggregator knows what is active and raises nothing twice."""
+
+import sqlite3
+
+from schemas.codec import JSON, decode, encode
+from schemas.messages import Alert
+
+ACTIVE_STATES = ("pending", "firing", "stale")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS transitions (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    wall_s REAL NOT NULL,
+    alert_id TEXT NOT NULL,
+    vessel TEXT NOT NULL,
+    kind TEXT NOT NULL,
+    side TEXT,
+    level TEXT NOT NULL,
+    state TEXT NOT NULL,
+    t_s REAL NOT NULL,
+    payload BLOB NOT NULL
+);
+CREATE INDEX IF NOT EXISTS transitions_by_alert ON transitions (alert_id, id);
+CREATE INDEX IF NOT EXISTS transitions_by_time ON transitions (wall_s);
+"""
+
+
+class Journal:
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self._db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.executescript(_SCHEMA)
+
+    def append(self, alert: Alert, wall_s: float) -> None:
+        self._db.execute(
+            "INSERT INTO transitions (wall_s, alert_id, vessel, kind, side, level, state, t_s, payload) VALUES (?,?,?,?,?,?,?,?,?)",
+            (wall_s, alert.alert_id, alert.vessel, alert.kind, alert.side, alert.level, alert.state, alert.t_s, encode(alert, JSON)),
+        )
+
+    def active(self) -> list[Alert]:
+        """The latest transition of every alert that is still pending, firing or stale."""
+        rows = self._db.execute(
+            "SELECT payload FROM transitions WHERE id IN (SELECT MAX(id) FROM transitions GROUP BY alert_id)"
+            f" AND state IN ({','.join('?' * len(ACTIVE_STATES))}) ORDER BY id",
+            ACTIVE_STATES,
+        )
+        return [decode(row[0], JSON, Alert) for row in rows]
+
+    def since(self, wall_s: float = 0.0, vessel: str | None = None) -> list[tuple[float, Alert]]:
+        query, args = "SELECT wall_s, payload FROM transitions WHERE wall_s >= ?", [wall_s]
+        if vessel:
+            query, args = query + " AND vessel = ?", args + [vessel]
+        return [(row[0], decode(row[1], JSON, Alert)) for row in self._db.execute(query + " ORDER BY id", args)]
+
+    def close(self) -> None:
+        self._db.close()

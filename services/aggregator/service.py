@@ -1,0 +1,84 @@
+"""The aggregator's Zenoh shell: estimates, health, fix arrivals and vessel liveliness in;
+alert transitions out on fleet/<v>/alert (after the journal has them); fleet/status answered."""
+
+import collections
+import logging
+import time
+
+import zenoh
+
+from schemas.codec import JSON, DecodeError, decode, encode
+from schemas.keys import FLEET_STATUS, BadKey, all_vessels, parse_vessel_key, vessel_key
+from schemas.messages import FaultEstimate, VesselHealth
+from services.aggregator.core import AggregatorCore
+from services.runtime import BurstLog
+
+log = logging.getLogger("propwatch.aggregator")
+
+
+def _drain(channel, limit: int = 20000):
+    for _ in range(limit):
+        item = channel.try_recv()
+        if item is None:
+            return
+        yield item
+
+
+def run_aggregator(session: zenoh.Session, core: AggregatorCore, stop, poll_s: float = 0.02, encoding: str = JSON) -> None:
+    fifo = zenoh.handlers.FifoChannel
+    faults = session.declare_subscriber(all_vessels("fault"), fifo(50000))
+    health = session.declare_subscriber(all_vessels("health"), fifo(50000))
+    fixes = session.declare_subscriber(all_vessels("gnss"), fifo(200000))  # arrival times only
+    alive = session.liveliness().declare_subscriber(all_vessels("alive"), fifo(10000), history=True)
+    fleet_q = session.declare_queryable(FLEET_STATUS, fifo(1000))
+    vessel_q = session.declare_queryable(all_vessels("status"), fifo(1000))
+    refused = collections.Counter()
+    burst = BurstLog(log)
+    log.info("aggregator up; %d active alerts from %s", len(core.active), core.journal.path)
+
+    def publish(alerts):
+        for alert in alerts:
+            session.put(vessel_key(alert.vessel, "alert"), encode(alert, encoding), encoding=zenoh.Encoding(encoding))
+            log.info("alert %s %s (value %.3f)", alert.alert_id, alert.state, alert.value)
+
+    def vessel_of(key):
+        try:
+            return parse_vessel_key(key)[0]
+        except BadKey as bad:
+            refused[bad.reason] += 1
+            burst.warning(bad.reason, f"refused sample on {key}: {bad}")
+            return None
+
+    try:
+        while not stop.is_set():
+            now = time.time()
+            # fixes before liveliness: a vessel's last fixes are in flight when its token goes
+            for sample in _drain(fixes):
+                vessel = vessel_of(sample.key_expr)
+                if vessel:
+                    publish(core.on_fix_arrival(vessel, now))
+            for sample in _drain(alive):
+                vessel = vessel_of(sample.key_expr)
+                if vessel:
+                    publish(core.on_alive(vessel, sample.kind == zenoh.SampleKind.PUT, now))
+            for channel, kind, handler in ((faults, FaultEstimate, core.on_fault), (health, VesselHealth, core.on_health)):
+                for sample in _drain(channel):
+                    try:
+                        message = decode(sample.payload.to_bytes(), str(sample.encoding), kind)
+                    except DecodeError as error:
+                        refused[error.reason] += 1
+                        burst.warning(error.reason, f"refused {kind.__name__} on {sample.key_expr}: {error}")
+                        continue
+                    publish(handler(message, now))
+            publish(core.tick(now))
+            for query in _drain(fleet_q):
+                query.reply(FLEET_STATUS, encode(core.status(now), encoding), encoding=zenoh.Encoding(encoding))
+            for query in _drain(vessel_q):
+                vessel = vessel_of(query.key_expr)
+                if vessel:
+                    query.reply(vessel_key(vessel, "status"), encode(core.status(now, vessel), encoding), encoding=zenoh.Encoding(encoding))
+            stop.wait(poll_s)
+    finally:
+        for entity in (faults, health, fixes, alive, fleet_q, vessel_q):
+            entity.undeclare()
+        log.info("aggregator down; refused %s", dict(refused) or "nothing")

@@ -1,0 +1,170 @@
+"""`propwatch vessel | estimator | aggregator | status | alerts`: the service shells' CLI.
+
+Each service: settings from `--config FILE` (its TOML table), PROPWATCH_* env vars, then flags;
+`--zenoh-config FILE` (json5) for endpoints, mode and security, else `--connect ENDPOINT`;
+logs to stderr (`--log-format json`); stops cleanly on SIGINT/SIGTERM, closing its session.
+"""
+
+import json
+import os
+import re
+import socket
+import sys
+import time
+
+import msgspec
+import zenoh
+
+from schemas.codec import JSON, MSGPACK, decode
+from schemas.keys import FLEET_STATUS
+from schemas.messages import FleetStatus
+from services import offline
+from services.aggregator.core import AggregatorCore
+from services.aggregator.journal import Journal
+from services.aggregator.service import run_aggregator
+from services.estimator.core import EstimatorCore
+from services.estimator.hulls import HullStore
+from services.estimator.service import run_estimator
+from services.runtime import load_settings, setup_logging, stop_on_signals, zenoh_config
+from services.twin.alerting import default_rules
+from services.vessel.agent import run_vessel
+from services.vessel.sources import open_source
+
+
+def _common(parser) -> None:
+    parser.add_argument("--config", help="TOML settings file (this service's table)")
+    parser.add_argument("--zenoh-config", help="Zenoh json5 config (endpoints, mode, TLS, ACL)")
+    parser.add_argument("--connect", action="append", help="router endpoint when no --zenoh-config (default tcp/127.0.0.1:7447)")
+    parser.add_argument("--log-format", choices=("text", "json"), default="text")
+
+
+def _session(args) -> zenoh.Session:
+    return zenoh.open(zenoh_config(args.zenoh_config, connect=args.connect))
+
+
+def add_parsers(sub) -> None:
+    ves = sub.add_parser("vessel", help="publish a vessel's fixes (and commands) on fleet/<id>/...")
+    _common(ves)
+    ves.add_argument("--id", required=True, help="vessel id: lowercase letters, digits, '-'")
+    ves.add_argument("--source", required=True, help="sim:, csv:PATH or nmea:PATH")
+    ves.add_argument("--speed", type=float, default=1.0, help="replay speed, x real time (0 = as fast as possible)")
+    ves.add_argument("--encoding", choices=(JSON, MSGPACK), default=JSON)
+    offline.add_sim_options(ves)
+    ves.set_defaults(run=run_vessel_cmd)
+
+    est = sub.add_parser("estimator", help="run the twins of the vessels this worker owns")
+    _common(est)
+    est.add_argument("--id", help="worker id (default: host name and pid)")
+    est.add_argument("--hulls", help="directory of <vessel>.toml / default.toml hull files")
+    est.add_argument("--publish-period", type=float, help="vessel seconds between estimates per vessel (default 1)")
+    est.set_defaults(run=run_estimator_cmd)
+
+    agg = sub.add_parser("aggregator", help="alert rules, the alert journal and fleet/status")
+    _common(agg)
+    agg.add_argument("--journal", help="SQLite journal path (default propwatch-alerts.sqlite)")
+    agg.add_argument("--warning", type=float, help="loss threshold for warnings (0.15)")
+    agg.add_argument("--critical", type=float, help="loss threshold for critical alerts (0.40)")
+    agg.add_argument("--for", dest="for_s", type=float, help="vessel seconds above threshold before firing (10)")
+    agg.add_argument("--clear", dest="clear_s", type=float, help="vessel seconds below threshold - 0.05 before resolving (10)")
+    agg.add_argument("--stale", dest="stale_s", type=float, help="wall seconds without a fix before a vessel is stale (10)")
+    agg.add_argument("--link-lost", dest="link_lost_s", type=float, help="wall seconds without a fix before link_lost is critical (60)")
+    agg.add_argument("--silence", action="append", help="vessel under maintenance: its alerts are marked silenced")
+    agg.set_defaults(run=run_aggregator_cmd)
+
+    st = sub.add_parser("status", help="query fleet/status and print the fleet")
+    _common(st)
+    st.add_argument("--json", action="store_true")
+    st.add_argument("--timeout", type=float, default=3.0)
+    st.set_defaults(run=run_status_cmd)
+
+    al = sub.add_parser("alerts", help="print the alert journal")
+    al.add_argument("--journal", default="propwatch-alerts.sqlite")
+    al.add_argument("--since", type=float, default=0.0, help="wall seconds ago (0: everything)")
+    al.add_argument("--vessel")
+    al.add_argument("--json", action="store_true")
+    al.set_defaults(run=run_alerts_cmd)
+
+
+def run_vessel_cmd(args) -> int:
+    setup_logging(args.log_format)
+    messages = open_source(args.source, offline.sim_config(args) if args.source.startswith("sim") else None)
+    stop = stop_on_signals()
+    with _session(args) as session:
+        run_vessel(session, args.id, messages, stop, speed=args.speed, encoding=args.encoding)
+    return 0
+
+
+def run_estimator_cmd(args) -> int:
+    s = load_settings("estimator", {"id": re.sub(r"[^a-z0-9-]", "-", f"{socket.gethostname().lower()}-{os.getpid()}"), "hulls": None, "publish_period": 1.0},
+                      args.config, {"id": args.id, "hulls": args.hulls, "publish_period": args.publish_period})  # fmt: skip
+    setup_logging(args.log_format)
+    core = EstimatorCore(s["id"], HullStore(s["hulls"]), publish_period_s=s["publish_period"])
+    stop = stop_on_signals()
+    with _session(args) as session:
+        run_estimator(session, core, stop)
+    return 0
+
+
+AGGREGATOR_DEFAULTS = {"journal": "propwatch-alerts.sqlite", "warning": 0.15, "critical": 0.40, "for_s": 10.0,
+                       "clear_s": 10.0, "stale_s": 10.0, "link_lost_s": 60.0, "silence": []}  # fmt: skip
+
+
+def aggregator_core(settings: dict) -> AggregatorCore:
+    rules = default_rules(settings["warning"], settings["critical"], settings["for_s"], settings["clear_s"])
+    return AggregatorCore(Journal(settings["journal"]), rules, settings["stale_s"], settings["link_lost_s"],
+                          settings["clear_s"], settings["silence"])  # fmt: skip
+
+
+def run_aggregator_cmd(args) -> int:
+    flags = {k: getattr(args, k) for k in AGGREGATOR_DEFAULTS}
+    settings = load_settings("aggregator", AGGREGATOR_DEFAULTS, args.config, flags)
+    setup_logging(args.log_format)
+    core = aggregator_core(settings)
+    stop = stop_on_signals()
+    try:
+        with _session(args) as session:
+            run_aggregator(session, core, stop)
+    finally:
+        core.journal.close()
+    return 0
+
+
+def query_status(session: zenoh.Session, timeout_s: float = 3.0) -> FleetStatus | None:
+    for reply in session.get(FLEET_STATUS, timeout=timeout_s):
+        if reply.ok is not None:
+            return decode(reply.ok.payload.to_bytes(), str(reply.ok.encoding), FleetStatus)
+    return None
+
+
+def fleet_table(status: FleetStatus) -> str:
+    lines = [f"{'vessel':12s} {'model':9s} {'status':13s} {'port':>6s} {'stbd':>6s}  alerts"]
+    for v in status.vessels:
+        def loss(x):
+            return f"{x:+.2f}" if x is not None else "-"
+        firing = ", ".join(f"{a.kind}{' ' + a.side if a.side else ''} {a.level} ({a.state})" for a in v.alerts) or "-"
+        lines.append(f"{v.vessel:12s} {v.model or '-':9s} {'STALE' if v.stale else (v.status or '-'):13s} {loss(v.port_loss):>6s} {loss(v.stbd_loss):>6s}  {firing}")
+    return "\n".join(lines)
+
+
+def run_status_cmd(args) -> int:
+    with _session(args) as session:
+        status = query_status(session, args.timeout)
+    if status is None:
+        print("propwatch: error: no aggregator answered fleet/status", file=sys.stderr)
+        return 2
+    print(json.dumps(msgspec.to_builtins(status)) if args.json else fleet_table(status))
+    return 0
+
+
+def run_alerts_cmd(args) -> int:
+    journal = Journal(args.journal)
+    since = time.time() - args.since if args.since else 0.0
+    rows = journal.since(since, args.vessel)
+    journal.close()
+    if args.json:
+        print(json.dumps([dict(msgspec.to_builtins(a), wall_s=w) for w, a in rows]))
+        return 0
+    for wall, a in rows:
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(wall))
+        print(f"{stamp}Z {a.vessel:12s} {a.kind:22s} {a.side or '-':4s} {a.level:8s} {a.state:8s} value {a.value:.3f}")
+    return 0

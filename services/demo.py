@@ -1,0 +1,141 @@
+"""`propwatch demo`: the whole service on one machine, nothing to start first.
+
+An in-process Zenoh router on a free loopback port (or `--connect` to an existing one), a
+simulated fleet (one vessel losing 30 % port thrust at 60 s, one losing 20 % starboard thrust
+at 90 s), two estimator workers and the aggregator, each with its own Zenoh session, run at
+`--speed` times real time; alerts are printed as they fire, then the fleet table. The fleet's
+hull is commissioned first (learned from a healthy simulated S-turn run) and given to the
+estimators as default.toml, as an operator would after `propwatch calibrate`.
+"""
+
+import logging
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from schemas.codec import decode
+from schemas.keys import all_vessels
+from schemas.messages import Alert
+from services.aggregator.service import run_aggregator
+from services.commands import AGGREGATOR_DEFAULTS, aggregator_core, fleet_table, query_status
+from services.estimator.core import EstimatorCore
+from services.estimator.hulls import HullStore
+from services.estimator.service import run_estimator
+from services.runtime import free_tcp_endpoint, setup_logging, zenoh_config
+from services.twin.calibration import calibrate
+from services.twin.otter_params import params_to_toml
+from services.twin.scenarios import SCENARIOS, parse_fault
+from services.twin.simulator import SimConfig, simulate
+from services.vessel.agent import run_vessel
+from services.vessel.sources import open_source
+
+FAULTS = {1: ["port:0.3@60"], 3: ["stbd:0.2@90"]}  # vessel index -> faults
+
+
+def add_parser(sub) -> None:
+    demo = sub.add_parser("demo", help="a simulated fleet through the whole service, on this machine")
+    demo.add_argument("--vessels", type=int, default=6)
+    demo.add_argument("--speed", type=float, default=10.0, help="x real time")
+    demo.add_argument("--duration", type=float, default=300.0, help="vessel seconds")
+    demo.add_argument("--connect", help="use this router instead of an embedded one")
+    demo.add_argument("--journal", help="alert journal (default: a temporary file)")
+    demo.add_argument("--log-format", choices=("text", "json"), default="text")
+    demo.set_defaults(run=run_demo)
+
+
+def fleet_configs(vessels: int, duration_s: float, t0_s: float) -> dict[str, SimConfig]:
+    configs = {}
+    for i in range(vessels):
+        scenario = "straight" if i % 2 == 0 else "s-turn"
+        course = 45.0 + 30.0 * i
+        configs[f"otter-{i + 1}"] = SimConfig(
+            SCENARIOS[scenario](course), duration_s=duration_s, faults=[parse_fault(f) for f in FAULTS.get(i, [])],
+            t0_s=t0_s, seed=100 + i,
+        )  # fmt: skip
+    return configs
+
+
+def commission_hull(directory: Path) -> None:
+    """Learn the fleet's hull once from a healthy commissioning run; write default.toml."""
+    log = simulate(SimConfig(SCENARIOS["s-turn"](), duration_s=300.0, seed=99))
+    rows = zip(*(log[k] for k in ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg", "port_rpm_cmd", "stbd_rpm_cmd")))
+    (directory / "default.toml").write_text(params_to_toml(calibrate(rows).params, "propwatch demo: commissioned hull"))
+
+
+def run_demo(args) -> int:
+    setup_logging(args.log_format, "WARNING")
+    endpoint = args.connect or free_tcp_endpoint()
+    stop = threading.Event()
+    with tempfile.TemporaryDirectory() as tmp:
+        journal = args.journal or str(Path(tmp) / "alerts.sqlite")
+        commission_hull(Path(tmp))
+        router = None if args.connect else zenoh.open(zenoh_config(mode="router", listen=[endpoint], connect=[]))
+        sessions = [zenoh.open(zenoh_config(connect=[endpoint])) for _ in range(5)]
+        try:
+            return _run(args, sessions, journal, HullStore(tmp), stop)
+        finally:
+            stop.set()
+            for session in sessions:
+                session.close()
+            if router is not None:
+                router.close()
+
+
+def _run(args, sessions, journal, hulls, stop) -> int:
+    watch, estimator_a, estimator_b, aggregator, fleet = sessions
+    core = aggregator_core(dict(AGGREGATOR_DEFAULTS, journal=journal))
+    workers = [
+        threading.Thread(target=run_estimator, args=(estimator_a, EstimatorCore("worker-a", hulls), stop), daemon=True),
+        threading.Thread(target=run_estimator, args=(estimator_b, EstimatorCore("worker-b", hulls), stop), daemon=True),
+        threading.Thread(target=run_aggregator, args=(aggregator, core, stop), daemon=True),
+    ]
+    alerts = watch.declare_subscriber(all_vessels("alert"), zenoh.handlers.FifoChannel(10000))
+    for thread in workers:
+        thread.start()
+    time.sleep(1.0)  # the workers hear each other before the fleet sails
+    t0 = time.time()
+    configs = fleet_configs(args.vessels, args.duration, t0)
+    print(f"propwatch demo: {args.vessels} vessels for {args.duration:g} s at {args.speed:g}x "
+          f"(otter-2 loses 30 % port thrust at 60 s, otter-4 20 % starboard at 90 s)", flush=True)  # fmt: skip
+    finished = [threading.Event() for _ in configs]
+    agents = [threading.Thread(target=_sail, args=(fleet, vessel, config, stop, args.speed, done), daemon=True)
+              for (vessel, config), done in zip(configs.items(), finished)]  # fmt: skip
+    for agent in agents:
+        agent.start()
+    printed: set[str] = set()
+    while not all(done.is_set() for done in finished):
+        _print_alerts(alerts, t0, printed)
+        time.sleep(0.1)
+    time.sleep(1.5)  # the last estimates reach the aggregator
+    _print_alerts(alerts, t0, printed)
+    status = query_status(watch)
+    print(fleet_table(status) if status else "no fleet status (aggregator did not answer)")
+    return 0 if status else 1
+
+
+def _sail(session, vessel, config, stop, speed, done) -> None:
+    """A vessel that sends its run, says it is done, and stays alive until the demo ends."""
+    run_vessel(session, vessel, _then_set(open_source("sim:", config), done), stop, speed, linger=True)
+
+
+def _then_set(messages, done):
+    yield from messages
+    done.set()
+
+
+def _print_alerts(channel, t0, printed: set) -> None:
+    """Raises and resolutions as they happen (a suspended alert resuming is not a new one)."""
+    while (sample := channel.try_recv()) is not None:
+        alert = decode(sample.payload.to_bytes(), str(sample.encoding), Alert)
+        if alert.state == "firing" and alert.alert_id in printed:
+            continue
+        if alert.state == "resolved":
+            printed.discard(alert.alert_id)
+        elif alert.state == "firing":
+            printed.add(alert.alert_id)
+        if alert.state in ("firing", "resolved"):
+            side = f" {alert.side}" if alert.side else ""
+            print(f"  t={alert.t_s - t0:6.1f} s  {alert.vessel}: {alert.level} {alert.kind}{side} {alert.state} (value {alert.value:.2f})", flush=True)
