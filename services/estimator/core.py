@@ -157,6 +157,7 @@ class EstimatorCore:
         estimate and health per publish period of vessel time, and health alone (at most once
         a period of wall time) for a vessel with only rejections to report."""
         queue, self._queue = self._queue, []
+        out, published = [], set()
         for vessel, result in self.fleet.feed([(v, kw) for v, kw in queue if v in self.fleet.twins]):
             state = self.vessels[vessel]
             state.dirty = True
@@ -166,22 +167,20 @@ class EstimatorCore:
             state.fixes += 1
             state.fix_times.append(result.t_s)
             state.estimate = result
-        out = []
+            if result.t_s >= state.next_publish_s:  # every period of vessel time, even in a burst
+                state.next_publish_s = result.t_s + self.publish_period_s
+                out.append((vessel, self.fault_message(vessel, result)))
+                published.add(vessel)
         for vessel, state in self.vessels.items():
-            est = state.estimate
-            due = est is not None and est.t_s >= state.next_publish_s
-            if due:
-                state.next_publish_s = est.t_s + self.publish_period_s
-                out.append((vessel, self.fault_message(vessel)))
-            if due or (state.dirty and wall_s - state.last_health_wall_s >= self.publish_period_s):
+            if vessel in published or (state.dirty and wall_s - state.last_health_wall_s >= self.publish_period_s):
                 out.append((vessel, self.health_message(vessel, wall_s)))
                 state.dirty, state.last_health_wall_s = False, wall_s
         return out
 
-    def fault_message(self, vessel: str) -> FaultEstimate:
-        state, est = self.vessels[vessel], self.vessels[vessel].estimate
+    def fault_message(self, vessel: str, est) -> FaultEstimate:
+        state = self.vessels[vessel]
         split = split_losses(est.loss["port"], est.loss["stbd"])
-        excitation = self.fleet.twins[vessel].side_excitation()
+        excitation = est.side_excitation
         return FaultEstimate(
             t_s=est.t_s, vessel=vessel, model=est.model, status=est.status,
             port_loss=est.loss["port"], stbd_loss=est.loss["stbd"],

@@ -86,6 +86,7 @@ class Estimate:
     loss: dict[str, float]  # per propeller ("port", "stbd"); theta itself for the otter model
     loss_std: dict[str, float]
     side_excited: dict[str, bool]  # enough recent excitation to judge that propeller
+    side_excitation: dict[str, float]  # smoothed excitation per propeller (see Twin.side_excitation)
 
 
 @dataclass(frozen=True, slots=True)
@@ -333,4 +334,5 @@ class Twin:
             loss=dict(zip(SIDES, np.asarray(loss, dtype=float).tolist())),
             loss_std=dict(zip(SIDES, np.asarray(loss_std, dtype=float).tolist())),
             side_excited=dict(zip(SIDES, (bool(e) and status == "ok" for e in side_excited))),
+            side_excitation=self.side_excitation(),
         )
