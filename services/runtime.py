@@ -41,6 +41,15 @@ def free_tcp_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
+def drain(channel, limit: int = 20000):
+    """What a FifoChannel holds now, at most ``limit`` items: no channel starves the others."""
+    for _ in range(limit):
+        item = channel.try_recv()
+        if item is None:
+            return
+        yield item
+
+
 class JsonFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
         return json.dumps({"t": record.created, "level": record.levelname, "logger": record.name, "msg": record.getMessage()})

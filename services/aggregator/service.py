@@ -11,17 +11,9 @@ from schemas.codec import JSON, DecodeError, decode, encode
 from schemas.keys import FLEET_STATUS, BadKey, all_vessels, parse_vessel_key, vessel_key
 from schemas.messages import FaultEstimate, VesselHealth
 from services.aggregator.core import AggregatorCore
-from services.runtime import BurstLog
+from services.runtime import BurstLog, drain
 
 log = logging.getLogger("propwatch.aggregator")
-
-
-def _drain(channel, limit: int = 20000):
-    for _ in range(limit):
-        item = channel.try_recv()
-        if item is None:
-            return
-        yield item
 
 
 def run_aggregator(session: zenoh.Session, core: AggregatorCore, stop, poll_s: float = 0.02, encoding: str = JSON) -> None:
@@ -53,16 +45,16 @@ def run_aggregator(session: zenoh.Session, core: AggregatorCore, stop, poll_s: f
         while not stop.is_set():
             now = time.time()
             # fixes before liveliness: a vessel's last fixes are in flight when its token goes
-            for sample in _drain(fixes):
+            for sample in drain(fixes):
                 vessel = vessel_of(sample.key_expr)
                 if vessel:
                     publish(core.on_fix_arrival(vessel, now))
-            for sample in _drain(alive):
+            for sample in drain(alive):
                 vessel = vessel_of(sample.key_expr)
                 if vessel:
                     publish(core.on_alive(vessel, sample.kind == zenoh.SampleKind.PUT, now))
             for channel, kind, handler in ((faults, FaultEstimate, core.on_fault), (health, VesselHealth, core.on_health)):
-                for sample in _drain(channel):
+                for sample in drain(channel):
                     try:
                         message = decode(sample.payload.to_bytes(), str(sample.encoding), kind)
                     except DecodeError as error:
@@ -71,9 +63,9 @@ def run_aggregator(session: zenoh.Session, core: AggregatorCore, stop, poll_s: f
                         continue
                     publish(handler(message, now))
             publish(core.tick(now))
-            for query in _drain(fleet_q):
+            for query in drain(fleet_q):
                 query.reply(FLEET_STATUS, encode(core.status(now), encoding), encoding=zenoh.Encoding(encoding))
-            for query in _drain(vessel_q):
+            for query in drain(vessel_q):
                 vessel = vessel_of(query.key_expr)
                 if vessel:
                     query.reply(vessel_key(vessel, "status"), encode(core.status(now, vessel), encoding), encoding=zenoh.Encoding(encoding))

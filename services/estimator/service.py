@@ -13,19 +13,11 @@ from schemas.codec import JSON, encode
 from schemas.keys import WORKERS, BadKey, all_vessels, parse_worker_key, vessel_key, worker_key
 from schemas.messages import FaultEstimate
 from services.estimator.core import EstimatorCore
+from services.runtime import drain
 
 log = logging.getLogger("propwatch.estimator")
 
 MEMBERSHIP_SETTLE_S = 0.5  # hear the other workers before claiming any vessel
-DRAIN_LIMIT = 20000  # samples per channel per turn, so no channel starves the others
-
-
-def _drain(channel, limit: int = DRAIN_LIMIT):
-    for _ in range(limit):
-        sample = channel.try_recv()
-        if sample is None:
-            return
-        yield sample
 
 
 def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: float = 0.01, encoding: str = JSON) -> None:
@@ -41,7 +33,7 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
     try:
         while not stop.is_set():
             busy = False
-            for sample in _drain(members):
+            for sample in drain(members):
                 try:
                     worker = parse_worker_key(sample.key_expr)
                 except BadKey:
@@ -52,13 +44,13 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
             if time.monotonic() < settle_until:
                 stop.wait(poll_s)
                 continue
-            for sample in _drain(faults):
+            for sample in drain(faults):
                 core.ingest_fault(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
-            for sample in _drain(commands):
+            for sample in drain(commands):
                 busy = True
                 core.ingest_command(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
             now = time.time()
-            for sample in _drain(gnss):
+            for sample in drain(gnss):
                 busy = True
                 core.ingest_fix(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
             for vessel, message in core.step(time.time()):
