@@ -57,6 +57,7 @@ def add_parsers(sub) -> None:
     est.add_argument("--id", help="worker id (default: host name and pid)")
     est.add_argument("--hulls", help="directory of <vessel>.toml / default.toml hull files")
     est.add_argument("--publish-period", type=float, help="vessel seconds between estimates per vessel (default 1)")
+    est.add_argument("--keys", default="fleet/*", help="vessels to listen to, a key expression for fleet/<v> (default fleet/*)")
     est.set_defaults(run=run_estimator_cmd)
 
     agg = sub.add_parser("aggregator", help="alert rules, the alert journal and fleet/status")
@@ -101,7 +102,7 @@ def run_estimator_cmd(args) -> int:
     core = EstimatorCore(s["id"], HullStore(s["hulls"]), publish_period_s=s["publish_period"])
     stop = stop_on_signals()
     with _session(args) as session:
-        run_estimator(session, core, stop)
+        run_estimator(session, core, stop, keys=args.keys)
     return 0
 
 

@@ -8,8 +8,10 @@
 - link: a vessel with no fix for stale_s wall seconds, or whose liveliness token went away, is
   STALE: a link_lost warning in state ``stale``, and every alert of it that was firing is
   suspended (state ``stale``, never resolved by it); after link_lost_s it is a link_lost
-  critical. While stale, nothing else is raised for the vessel. When fixes come back both clear
-  and the suspended alerts resume.
+  critical. While stale the vessel's other alerts are inhibited: estimates still arrive (they
+  come from fixes received before the link went, and nothing accepted is lost) and are judged,
+  but what would fire is recorded as suspended (``stale``) and notifies (``firing``) only when
+  the vessel is back. When fixes come back the link alerts clear and the suspended ones resume.
 Every transition is appended to the journal before it is returned for publishing; on start the
 journal's active alerts are restored, so a restart raises nothing twice.
 """
@@ -71,6 +73,8 @@ class AggregatorCore:
             view.reset_fired_t_s = alert.t_s
 
     def _emit(self, vessel, kind, side, level, state, value, threshold, t_s, since_s, wall_s) -> Alert:
+        if state == "firing" and kind != "link_lost" and self.vessels[vessel].stale:
+            state = "stale"  # inhibited while offline: it fires when the vessel is back
         alert = Alert(alert_id=alert_id(vessel, kind, side, level), vessel=vessel, kind=kind, side=side, level=level,
                       state=state, value=float(value), threshold=float(threshold), t_s=float(t_s),
                       since_s=float(since_s), silenced=vessel in self.silenced)  # fmt: skip
@@ -97,8 +101,6 @@ class AggregatorCore:
     def on_fault(self, est: FaultEstimate, wall_s: float) -> list[Alert]:
         view = self._view(est.vessel)
         view.estimate = est
-        if view.stale:  # offline: its other alerts are inhibited
-            return []
         out = []
         for tracker in view.trackers.values():
             rule = tracker.rule
@@ -114,8 +116,6 @@ class AggregatorCore:
 
     def on_health(self, health: VesselHealth, wall_s: float) -> list[Alert]:
         view = self._view(health.vessel)
-        if view.stale:
-            return []
         out = []
         degraded = health.gnss.fix == "none" or (health.gnss.hdop is not None and health.gnss.hdop > HDOP_DEGRADED)
         tracker = view.trackers[alert_id(health.vessel, "gnss_degraded", None, "warning")]

@@ -20,10 +20,14 @@ log = logging.getLogger("propwatch.estimator")
 MEMBERSHIP_SETTLE_S = 0.5  # hear the other workers before claiming any vessel
 
 
-def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: float = 0.01, encoding: str = JSON) -> None:
+def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: float = 0.01, encoding: str = JSON, keys: str = "fleet/*") -> None:
+    """``keys`` narrows the vessels this worker listens to (e.g. fleet/site-a-*), a key
+    expression for fleet/<v>; ownership among the workers still decides who judges which."""
+    if not keys.startswith("fleet/") or keys.count("/") != 1:
+        raise ValueError(f"--keys must be a key expression for fleet/<vessel>, e.g. fleet/*, got {keys!r}")
     fifo = zenoh.handlers.FifoChannel
-    gnss = session.declare_subscriber(all_vessels("gnss"), fifo(200000))
-    commands = session.declare_subscriber(all_vessels("propulsion"), fifo(200000))
+    gnss = session.declare_subscriber(f"{keys}/gnss", fifo(200000))
+    commands = session.declare_subscriber(f"{keys}/propulsion", fifo(200000))
     faults = session.declare_subscriber(all_vessels("fault"), fifo(50000))
     members = session.liveliness().declare_subscriber(f"{WORKERS}/*", fifo(1000), history=True)
     token = session.liveliness().declare_token(worker_key(core.worker))

@@ -1,0 +1,95 @@
+"""The estimator's core without a network: ownership, models, warm starts, health."""
+
+import collections
+
+import msgspec
+import pytest
+
+from schemas.codec import JSON, encode
+from schemas.messages import FaultEstimate, GnssFix, PropulsionCommand
+from services.estimator.core import EstimatorCore
+from services.estimator.hulls import HullStore
+from services.estimator.rendezvous import owner
+from services.runtime import load_settings
+from services.twin.otter_params import OtterParams, params_to_toml
+
+
+def test_rendezvous_spreads_vessels_and_moves_only_the_leavers():
+    vessels = [f"v{i}" for i in range(2000)]
+    three = {v: owner(v, ["a", "b", "c"]) for v in vessels}
+    shares = collections.Counter(three.values())
+    assert all(550 < n < 780 for n in shares.values())  # about a third each
+    two = {v: owner(v, ["a", "c"]) for v in vessels}
+    assert all(two[v] == three[v] for v in vessels if three[v] != "b")  # nobody else moves
+    assert owner("v1", []) is None
+
+
+def put_fix(core, vessel, t, wall=None, **kw):
+    fix = GnssFix(t_s=t, lat_deg=63.43 + 1e-5 * t, lon_deg=10.40, sog_mps=1.5, cog_deg=0.0, seq=int(t * 5), **kw)
+    core.ingest_fix(f"fleet/{vessel}/gnss", encode(fix, JSON), JSON, wall if wall is not None else t)
+
+
+def test_a_worker_keeps_only_the_vessels_it_owns_and_hands_them_over():
+    core = EstimatorCore("a")
+    core.set_workers({"a", "b"})
+    mine = [v for v in (f"v{i}" for i in range(20)) if owner(v, ["a", "b"]) == "a"]
+    for i in range(20):
+        put_fix(core, f"v{i}", 0.0)
+    assert sorted(core.vessels) == sorted(mine)
+    core.step(0.0)
+    assert sorted(core.set_workers({"a", "b", "c"})) == sorted(v for v in mine if owner(v, ["a", "b", "c"]) != "a")
+
+
+def test_commands_switch_a_vessel_to_the_otter_model_with_its_hull_file(tmp_path):
+    (tmp_path / "v1.toml").write_text(params_to_toml(OtterParams(d_u_nspm=90.0)))
+    core = EstimatorCore("a", HullStore(str(tmp_path)))
+    cmd = PropulsionCommand(t_s=0.0, port_rpm_cmd=690.0, stbd_rpm_cmd=690.0)
+    core.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON)
+    for k in range(30):
+        put_fix(core, "v1", 0.2 * k)
+    out = core.step(10.0)
+    fault = [m for _, m in out if isinstance(m, FaultEstimate)][0]
+    assert fault.model == "otter" and fault.hull == "file"
+    assert core.fleet.twins["v1"].config.hull.d_u_nspm == 90.0
+
+
+def test_a_taken_over_vessel_warm_starts_from_the_last_published_estimate():
+    donor = EstimatorCore("b")
+    cmd = PropulsionCommand(t_s=0.0, port_rpm_cmd=690.0, stbd_rpm_cmd=690.0)
+    donor.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON)
+    put_fix(donor, "v1", 0.0)
+    donor.step(0.0)
+    last = donor.fault_message("v1", donor.vessels["v1"].estimate)
+    last = msgspec.structs.replace(last, port_loss=0.31, stbd_loss=0.02)
+    heir = EstimatorCore("a")
+    heir.ingest_fault("fleet/v1/fault", encode(last, JSON), JSON)
+    heir.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON)
+    put_fix(heir, "v1", 5.0)
+    heir.step(5.0)
+    assert heir.vessels["v1"].estimate.theta == {"port": 0.31, "stbd": 0.02}
+
+
+def test_health_counts_lost_fixes_and_every_rejection():
+    core = EstimatorCore("a")
+    put_fix(core, "v1", 0.0)
+    put_fix(core, "v1", 1.0)  # seq 0 -> 5: four lost
+    put_fix(core, "v1", 0.5)  # older than the last: refused by the twin
+    core.ingest_fix("fleet/v1/gnss", b"junk", JSON, 2.0)
+    core.ingest_fix("fleet/bad id/gnss", b"{}", JSON, 2.0)
+    out = core.step(2.0)
+    health = [m for _, m in out if not isinstance(m, FaultEstimate)][-1]
+    assert health.link.lost_by_seq == 4
+    assert health.rejected == {"out_of_order": 1, "undecodable": 1}
+    assert core.bad_keys == {"bad_vessel_id": 1}
+
+
+def test_settings_flags_beat_env_beat_file(tmp_path, monkeypatch):
+    path = tmp_path / "propwatch.toml"
+    path.write_text('[estimator]\nid = "from-file"\npublish_period = 2.0\nhulls = "/file"\n')
+    monkeypatch.setenv("PROPWATCH_PUBLISH_PERIOD", "3.0")
+    defaults = {"id": "default", "hulls": None, "publish_period": 1.0}
+    got = load_settings("estimator", defaults, str(path), {"id": "from-flag", "hulls": None, "publish_period": None})
+    assert got == {"id": "from-flag", "hulls": "/file", "publish_period": 3.0}
+    path.write_text('[estimator]\ntypo = 1\n')
+    with pytest.raises(ValueError, match="typo"):
+        load_settings("estimator", defaults, str(path), {})

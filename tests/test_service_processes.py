@@ -1,0 +1,74 @@
+"""The services as processes, as an operator runs them: `propwatch vessel | estimator |
+aggregator | status | alerts` against a router, and a clean exit on SIGTERM."""
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from services.runtime import free_tcp_endpoint, zenoh_config
+
+PROPWATCH = shutil.which("propwatch") or str(Path(sys.executable).parent / "propwatch")
+
+
+def start(*args):
+    return subprocess.Popen([PROPWATCH, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def run(*args, timeout=60):
+    return subprocess.run([PROPWATCH, *map(str, args)], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture
+def router():
+    endpoint = free_tcp_endpoint()
+    with zenoh.open(zenoh_config(mode="router", listen=[endpoint], connect=[])):
+        yield endpoint
+
+
+def test_operator_commands_and_a_clean_sigterm(router, tmp_path):
+    journal = tmp_path / "alerts.sqlite"
+    services = [
+        start("aggregator", "--connect", router, "--journal", journal, "--log-format", "json"),
+        start("estimator", "--connect", router, "--id", "w1"),
+    ]
+    try:
+        time.sleep(3.0)  # both up and hearing each other
+        vessel = start("vessel", "--connect", router, "--id", "otter-9", "--source", "sim:", "--duration", "200",
+                       "--fault", "port:0.3@30", "--speed", "10", "--scenario", "straight")  # fmt: skip
+        services.append(vessel)
+        deadline = time.monotonic() + 25
+        while time.monotonic() < deadline:  # the alert fires while the vessel is still sailing
+            status = run("status", "--connect", router, "--json")
+            vessels = json.loads(status.stdout)["vessels"] if status.returncode == 0 else []
+            if vessels and any(a["state"] == "firing" for a in vessels[0]["alerts"]):
+                break
+            time.sleep(0.5)
+        table = run("status", "--connect", router)
+        assert table.returncode == 0, table.stderr
+        assert "otter-9" in table.stdout and "propeller_loss port warning (firing)" in table.stdout
+        alerts = run("alerts", "--journal", journal, "--json")
+        transitions = [(a["vessel"], a["kind"], a["side"], a["state"]) for a in json.loads(alerts.stdout)]
+        assert ("otter-9", "propeller_loss", "port", "firing") in transitions
+        assert "otter-9" in run("alerts", "--journal", journal, "--vessel", "otter-9").stdout
+    finally:
+        for process in services:
+            process.send_signal(signal.SIGTERM)
+        for process in services:
+            try:
+                assert process.wait(timeout=5) == 0  # closed its session and left
+            finally:
+                process.kill()
+    assert '"msg": "aggregator down' in services[0].stderr.read()
+    assert services[2].returncode == 0  # the vessel agent stopped mid-voyage, cleanly
+
+
+def test_status_without_an_aggregator_exits_2(router):
+    done = run("status", "--connect", router, "--timeout", "1")
+    assert done.returncode == 2 and "no aggregator answered" in done.stderr
