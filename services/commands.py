@@ -57,6 +57,7 @@ def add_parsers(sub) -> None:
     est.add_argument("--id", help="worker id (default: host name and pid)")
     est.add_argument("--hulls", help="directory of <vessel>.toml / default.toml hull files")
     est.add_argument("--publish-period", type=float, help="vessel seconds between estimates per vessel (default 1)")
+    est.add_argument("--learn", type=float, help="learn a vessel's hull online from its first S vessel seconds when it has no hull file (default 0: off)")
     est.add_argument("--keys", default="fleet/*", help="vessels to listen to, a key expression for fleet/<v> (default fleet/*)")
     est.set_defaults(run=run_estimator_cmd)
 
@@ -96,10 +97,10 @@ def run_vessel_cmd(args) -> int:
 
 
 def run_estimator_cmd(args) -> int:
-    s = load_settings("estimator", {"id": re.sub(r"[^a-z0-9-]", "-", f"{socket.gethostname().lower()}-{os.getpid()}"), "hulls": None, "publish_period": 1.0},
-                      args.config, {"id": args.id, "hulls": args.hulls, "publish_period": args.publish_period})  # fmt: skip
+    s = load_settings("estimator", {"id": re.sub(r"[^a-z0-9-]", "-", f"{socket.gethostname().lower()}-{os.getpid()}"), "hulls": None, "publish_period": 1.0, "learn": 0.0},
+                      args.config, {"id": args.id, "hulls": args.hulls, "publish_period": args.publish_period, "learn": args.learn})  # fmt: skip
     setup_logging(args.log_format)
-    core = EstimatorCore(s["id"], HullStore(s["hulls"]), publish_period_s=s["publish_period"])
+    core = EstimatorCore(s["id"], HullStore(s["hulls"]), publish_period_s=s["publish_period"], learn_s=s["learn"])
     stop = stop_on_signals()
     with _session(args) as session:
         run_estimator(session, core, stop, keys=args.keys)

@@ -93,3 +93,33 @@ def test_settings_flags_beat_env_beat_file(tmp_path, monkeypatch):
     path.write_text('[estimator]\ntypo = 1\n')
     with pytest.raises(ValueError, match="typo"):
         load_settings("estimator", defaults, str(path), {})
+
+
+def test_a_vessel_without_a_hull_file_is_learned_online_then_judged():
+    from services.twin.scenarios import parse_fault, s_turn_path
+    from services.twin.simulator import SimConfig, simulate
+    from services.vessel.sources import from_log_columns
+
+    plant_hull = msgspec.structs.replace(OtterParams(), d_u_nspm=OtterParams().d_u_nspm * 1.3)  # not the book
+    from services.twin.otter_params import OtterPlantParams
+
+    log = simulate(SimConfig(s_turn_path(), duration_s=300.0, faults=[parse_fault("port:0.3@200")],
+                             plant=OtterPlantParams(hull=plant_hull), seed=4))  # fmt: skip
+    core = EstimatorCore("a", learn_s=120.0)
+    faults = []
+    for t, message in from_log_columns(log):
+        topic = "gnss" if isinstance(message, GnssFix) else "propulsion"
+        if topic == "gnss":
+            core.ingest_fix("fleet/v1/gnss", encode(message, JSON), JSON, t)
+        else:
+            core.ingest_command("fleet/v1/propulsion", encode(message, JSON), JSON)
+        faults += [m for _, m in core.step(t) if isinstance(m, FaultEstimate)]
+    t0 = log["t_s"][0]
+    learning = [f for f in faults if f.t_s - t0 < 119.0]
+    assert learning and all(f.hull == "learning" and not f.port_excited and f.status == "warming_up" for f in learning)
+    judged = [f for f in faults if f.hull == "learned" and f.port_excited]
+    before = [f for f in judged if f.t_s - t0 < 200.0]
+    after = [f for f in judged if f.t_s - t0 > 230.0]
+    assert before and all(abs(f.port_loss) < 0.08 and abs(f.stbd_loss) < 0.08 for f in before)
+    assert after and all(abs(f.port_loss - 0.3) < 0.06 for f in after)
+    assert core.health_message("v1", 0.0).hull == "learned"

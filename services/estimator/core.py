@@ -5,9 +5,15 @@ it at the edge and queue what is accepted; every refusal is counted by reason in
 health. ``step`` runs every queued fix through one batched ``Fleet`` and returns the
 FaultEstimate and VesselHealth messages that are due (one per vessel per ``publish_period_s``
 of vessel time). Only vessels this worker owns (rendezvous over the live workers) are kept.
+
+With ``learn_s`` > 0, a vessel that sends commands and has no hull file is learned online
+(DESIGN 3.3b): its first ``learn_s`` vessel seconds are declared healthy and collected, nothing
+is judged meanwhile (hull "learning", nothing excited), then the hull is fitted on them and
+frozen (hull "learned") and the vessel's twin restarts on it.
 """
 
 import collections
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -16,11 +22,14 @@ from schemas.keys import BadKey, parse_vessel_key
 from schemas.messages import FaultEstimate, GnssFix, GnssQuality, LinkHealth, PropulsionCommand, VesselHealth
 from services.estimator.hulls import HullStore
 from services.estimator.rendezvous import owner
+from services.twin.calibration import calibrate
 from services.twin.fleet import Fleet
 from services.twin.isolation import split_losses
 from services.twin.twin import FixRejected, TwinConfig
 
 RATE_WINDOW_S = 10.0
+
+log = logging.getLogger("propwatch.estimator")
 
 
 @dataclass
@@ -37,13 +46,16 @@ class VesselState:
     gnss: GnssQuality = GnssQuality()
     next_publish_s: float = -math.inf
     estimate: object = None  # the twin's latest Estimate
+    last_command: tuple[float, float, float] | None = None  # (t_s, port rpm, stbd rpm)
+    learning: list = field(default_factory=list)  # fixes collected to learn the hull from
     dirty: bool = False  # something to report (a rejection, say) since the last health
     last_health_wall_s: float = -math.inf
 
 
 class EstimatorCore:
-    def __init__(self, worker: str, hulls: HullStore | None = None, publish_period_s: float = 1.0) -> None:
+    def __init__(self, worker: str, hulls: HullStore | None = None, publish_period_s: float = 1.0, learn_s: float = 0.0) -> None:
         self.worker = worker
+        self.learn_s = learn_s
         self.hulls = hulls or HullStore(None)
         self.publish_period_s = publish_period_s
         self.workers: set[str] = {worker}
@@ -116,6 +128,7 @@ class EstimatorCore:
         twin = self._twin(vessel)
         try:
             twin.command(cmd.t_s, cmd.port_rpm_cmd, cmd.stbd_rpm_cmd)
+            state.last_command = (cmd.t_s, cmd.port_rpm_cmd, cmd.stbd_rpm_cmd)
         except FixRejected:
             state.dirty = True  # counted in the twin's rejections
 
@@ -145,6 +158,8 @@ class EstimatorCore:
             return twin
         state = self.vessels[vessel]
         hull, state.hull = self.hulls.lookup(vessel) if state.model == "otter" else (TwinConfig().hull, "book")
+        if state.hull == "book" and state.model == "otter" and self.learn_s > 0.0:
+            state.hull, state.learning = "learning", []
         last = self.last_published.get(vessel)
         theta0 = None
         if last is not None and last.model == state.model:
@@ -158,7 +173,8 @@ class EstimatorCore:
         a period of wall time) for a vessel with only rejections to report."""
         queue, self._queue = self._queue, []
         out, published = [], set()
-        for vessel, result in self.fleet.feed([(v, kw) for v, kw in queue if v in self.fleet.twins]):
+        batch = [(v, kw) for v, kw in queue if v in self.fleet.twins]
+        for (_, fix), (vessel, result) in zip(batch, self.fleet.feed(batch)):
             state = self.vessels[vessel]
             state.dirty = True
             if isinstance(result, FixRejected):
@@ -171,22 +187,43 @@ class EstimatorCore:
                 state.next_publish_s = result.t_s + self.publish_period_s
                 out.append((vessel, self.fault_message(vessel, result)))
                 published.add(vessel)
+            if state.hull == "learning":  # after publishing: this estimate is still the book hull's
+                self._learn(vessel, state, fix)
         for vessel, state in self.vessels.items():
             if vessel in published or (state.dirty and wall_s - state.last_health_wall_s >= self.publish_period_s):
                 out.append((vessel, self.health_message(vessel, wall_s)))
                 state.dirty, state.last_health_wall_s = False, wall_s
         return out
 
+    def _learn(self, vessel: str, state: VesselState, fix: dict) -> None:
+        """Collect a healthy fix; once learn_s are in, fit the hull and restart on it."""
+        if state.last_command is not None:
+            state.learning.append((fix["t_s"], fix["lat_deg"], fix["lon_deg"], fix["sog_mps"], fix["cog_deg"], *state.last_command[1:]))
+        if not state.learning or fix["t_s"] - state.learning[0][0] < self.learn_s:
+            return
+        try:
+            hull = calibrate(state.learning).params
+        except ValueError as error:  # too little usable data: try again on the next stretch
+            log.warning("vessel %s: hull not learned (%s); collecting again", vessel, error)
+            state.learning = []
+            return
+        state.hull, state.learning = "learned", []
+        twin = self.fleet.add(vessel, TwinConfig(model="otter", hull=hull))
+        t, port, stbd = state.last_command
+        twin.command(t, port, stbd)
+        log.info("vessel %s: hull learned from %.0f s and frozen", vessel, self.learn_s)
+
     def fault_message(self, vessel: str, est) -> FaultEstimate:
         state = self.vessels[vessel]
         split = split_losses(est.loss["port"], est.loss["stbd"])
         excitation = est.side_excitation
+        judged = state.hull != "learning"  # nothing is judged before the hull is learned
         return FaultEstimate(
-            t_s=est.t_s, vessel=vessel, model=est.model, status=est.status,
+            t_s=est.t_s, vessel=vessel, model=est.model, status=est.status if judged else "warming_up",
             port_loss=est.loss["port"], stbd_loss=est.loss["stbd"],
             port_loss_std=est.loss_std["port"], stbd_loss_std=est.loss_std["stbd"],
             common_loss=split.common, port_one_sided=split.port, stbd_one_sided=split.stbd,
-            port_excited=est.side_excited["port"], stbd_excited=est.side_excited["stbd"],
+            port_excited=est.side_excited["port"] and judged, stbd_excited=est.side_excited["stbd"] and judged,
             port_excitation=excitation["port"], stbd_excitation=excitation["stbd"],
             theta_a=est.theta.get("theta_a"), theta_r=est.theta.get("theta_r"),
             state=est.state, hull=state.hull, worker=self.worker, fixes=state.fixes,
