@@ -25,6 +25,7 @@ from services.aggregator.service import run_aggregator
 from services.estimator.core import EstimatorCore
 from services.estimator.hulls import HullStore
 from services.estimator.service import run_estimator
+from services.tracer.service import recording, run_tracer
 from services.runtime import load_settings, setup_logging, stop_on_signals, zenoh_config
 from services.twin.alerting import default_rules
 from services.vessel.agent import run_vessel
@@ -72,6 +73,16 @@ def add_parsers(sub) -> None:
     agg.add_argument("--link-lost", dest="link_lost_s", type=float, help="wall seconds without a fix before link_lost is critical (60)")
     agg.add_argument("--silence", action="append", help="vessel under maintenance: its alerts are marked silenced")
     agg.set_defaults(run=run_aggregator_cmd)
+
+    tr = sub.add_parser("tracer", help="stream the fleet to Rerun: a viewer, the web viewer, or an .rrd")
+    tr.add_argument("--zenoh-config", help="Zenoh json5 config (endpoints, mode, TLS, ACL)")
+    tr.add_argument("--router", action="append", help="Zenoh router endpoint when no --zenoh-config (default tcp/127.0.0.1:7447)")
+    sink = tr.add_mutually_exclusive_group(required=True)
+    sink.add_argument("--connect", metavar="URL", help="a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    sink.add_argument("--serve", action="store_true", help="serve gRPC and the web viewer (they listen on every interface)")
+    sink.add_argument("--save", metavar="FILE.rrd", help="write a recording")
+    tr.add_argument("--log-format", choices=("text", "json"), default="text")
+    tr.set_defaults(run=run_tracer_cmd)
 
     st = sub.add_parser("status", help="query fleet/status and print the fleet")
     _common(st)
@@ -128,6 +139,15 @@ def run_aggregator_cmd(args) -> int:
             run_aggregator(session, core, stop)
     finally:
         core.journal.close()
+    return 0
+
+
+def run_tracer_cmd(args) -> int:
+    setup_logging(args.log_format)
+    rec = recording(save=args.save, connect=args.connect, serve=args.serve)
+    stop = stop_on_signals()
+    with zenoh.open(zenoh_config(args.zenoh_config, connect=args.router)) as session:
+        run_tracer(session, rec, stop)
     return 0
 
 

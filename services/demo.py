@@ -25,6 +25,7 @@ from services.estimator.core import EstimatorCore
 from services.estimator.hulls import HullStore
 from services.estimator.service import run_estimator
 from services.runtime import free_tcp_endpoint, setup_logging, zenoh_config
+from services.tracer.service import recording, run_tracer
 from services.twin.calibration import calibrate
 from services.twin.otter_params import params_to_toml
 from services.twin.scenarios import SCENARIOS, parse_fault
@@ -42,6 +43,8 @@ def add_parser(sub) -> None:
     demo.add_argument("--duration", type=float, default=300.0, help="vessel seconds")
     demo.add_argument("--connect", help="use this router instead of an embedded one")
     demo.add_argument("--journal", help="alert journal (default: a temporary file)")
+    demo.add_argument("--rrd", default="demo.rrd", help="Rerun recording to write (default demo.rrd)")
+    demo.add_argument("--no-rrd", action="store_true", help="write no recording")
     demo.add_argument("--log-format", choices=("text", "json"), default="text")
     demo.set_defaults(run=run_demo)
 
@@ -73,7 +76,7 @@ def run_demo(args) -> int:
         journal = args.journal or str(Path(tmp) / "alerts.sqlite")
         commission_hull(Path(tmp))
         router = None if args.connect else zenoh.open(zenoh_config(mode="router", listen=[endpoint], connect=[]))
-        sessions = [zenoh.open(zenoh_config(connect=[endpoint])) for _ in range(5)]
+        sessions = [zenoh.open(zenoh_config(connect=[endpoint])) for _ in range(6)]
         try:
             return _run(args, sessions, journal, HullStore(tmp), stop)
         finally:
@@ -85,8 +88,12 @@ def run_demo(args) -> int:
 
 
 def _run(args, sessions, journal, hulls, stop) -> int:
-    watch, estimator_a, estimator_b, aggregator, fleet = sessions
+    watch, estimator_a, estimator_b, aggregator, fleet, tracer = sessions
     core = aggregator_core(dict(AGGREGATOR_DEFAULTS, journal=journal))
+    tracer_stop = threading.Event()  # stops after the others: it records to the end
+    tracing = None if args.no_rrd else threading.Thread(target=run_tracer, args=(tracer, recording(save=args.rrd), tracer_stop), daemon=True)
+    if tracing:
+        tracing.start()
     workers = [
         threading.Thread(target=run_estimator, args=(estimator_a, EstimatorCore("worker-a", hulls), stop), daemon=True),
         threading.Thread(target=run_estimator, args=(estimator_b, EstimatorCore("worker-b", hulls), stop), daemon=True),
@@ -113,6 +120,10 @@ def _run(args, sessions, journal, hulls, stop) -> int:
     _print_alerts(alerts, t0, printed)
     status = query_status(watch)
     print(fleet_table(status) if status else "no fleet status (aggregator did not answer)")
+    if tracing:
+        tracer_stop.set()
+        tracing.join(timeout=30)
+        print(f"recording: {args.rrd} (open it with: .venv/bin/rerun {args.rrd})")
     return 0 if status else 1
 
 

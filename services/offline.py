@@ -39,6 +39,7 @@ def add_parsers(sub) -> None:
     ana.add_argument("--vessel", help="vessel id for the report (default: the file name)")
     ana.add_argument("--json", action="store_true", help="print one JSON object")
     ana.add_argument("--trace", help="write every estimate to this CSV")
+    ana.add_argument("--rrd", help="write the track, every estimate and the alerts to this Rerun recording")
     ana.set_defaults(run=run_analyze)
 
 
@@ -149,6 +150,8 @@ def run_analyze(args) -> int:
             writer = csv.DictWriter(f, TRACE_COLUMNS)
             writer.writeheader()
             writer.writerows(result.trace)
+    if args.rrd:
+        write_rrd(args.rrd, vessel, result)
     if args.json:
         out = result.to_json(vessel)
         out["fixes"] = {"read": report.fixes, "used": result.fixes_used, "rejected": dict(report.rejected) | dict(result.rejected)}
@@ -156,6 +159,29 @@ def run_analyze(args) -> int:
         return 0
     _print_report(vessel, args.log, report, result)
     return 0
+
+
+def write_rrd(path: str, vessel: str, result) -> None:
+    """The tracer's entities for an offline run (vessel time from the log)."""
+    import rerun as rr
+
+    from services.tracer.logger import FleetLogger
+
+    rec = rr.RecordingStream("propwatch", recording_id=f"propwatch-analyze-{vessel}")
+    rec.save(path)
+    fleet = FleetLogger(rec)
+    for row in result.trace:
+        fleet.fix(vessel, row["t_s"], row["lat_deg"], row["lon_deg"], row["sog_mps"], row["cog_deg"])
+        fleet.estimate(vessel, row["t_s"], row["port_loss"], row["stbd_loss"], row["port_loss_std"],
+                       row["stbd_loss_std"], row["port_excitation"], row["stbd_excitation"])  # fmt: skip
+    for a in result.alerts:
+        side = f" {a['side']}" if a["side"] else ""
+        fleet.alert(vessel, a["t_s"], f"{a['level']} {a['kind']}{side} firing (value {a['value']:.3f})", a["level"], "firing")
+        if a["cleared_s"] is not None:
+            fleet.alert(vessel, a["cleared_s"], f"{a['level']} {a['kind']}{side} resolved", a["level"], "resolved")
+    fleet.flush()
+    rec.send_blueprint(fleet.blueprint())
+    rec.disconnect()
 
 
 def _json_default(value):

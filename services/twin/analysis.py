@@ -22,7 +22,8 @@ FINAL_WINDOW_S = 30.0
 
 TRACE_COLUMNS = (
     "t_s", "status", "port_loss", "stbd_loss", "port_loss_std", "stbd_loss_std", "common_loss",
-    "port_one_sided", "stbd_one_sided", "port_excited", "stbd_excited", "speed_mps", "course_rad",
+    "port_one_sided", "stbd_one_sided", "port_excited", "stbd_excited", "port_excitation",
+    "stbd_excitation", "speed_mps", "course_rad", "lat_deg", "lon_deg", "sog_mps", "cog_deg",
 )  # fmt: skip
 
 
@@ -94,7 +95,9 @@ def analyze(fixes, model: str = "auto", hull: OtterParams = OtterParams(), learn
             "port_loss_std": est.loss_std["port"], "stbd_loss_std": est.loss_std["stbd"],
             "common_loss": split.common, "port_one_sided": split.port, "stbd_one_sided": split.stbd,
             "port_excited": excited["port"], "stbd_excited": excited["stbd"],
+            "port_excitation": est.side_excitation["port"], "stbd_excitation": est.side_excitation["stbd"],
             "speed_mps": est.state["speed_mps"], "course_rad": est.state["course_rad"],
+            "lat_deg": fix.lat_deg, "lon_deg": fix.lon_deg, "sog_mps": fix.sog_mps, "cog_deg": fix.cog_deg,
         })  # fmt: skip
         for tracker in trackers:
             rule = tracker.rule

@@ -1,0 +1,1 @@
+"""The tracer: the fleet and every estimate in Rerun (DESIGN 5)."""
