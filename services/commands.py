@@ -29,7 +29,7 @@ from services.tracer.service import recording, run_tracer
 from services.runtime import load_settings, setup_logging, stop_on_signals, zenoh_config
 from services.twin.alerting import default_rules
 from services.vessel.agent import run_vessel
-from services.vessel.sources import open_source
+from services.vessel.sources import is_live, open_source
 
 
 def _common(parser) -> None:
@@ -47,7 +47,7 @@ def add_parsers(sub) -> None:
     ves = sub.add_parser("vessel", help="publish a vessel's fixes (and commands) on fleet/<id>/...")
     _common(ves)
     ves.add_argument("--id", required=True, help="vessel id: lowercase letters, digits, '-'")
-    ves.add_argument("--source", required=True, help="sim:, csv:PATH or nmea:PATH")
+    ves.add_argument("--source", required=True, help="sim:, csv:PATH, nmea:PATH, nmea-tcp:HOST:PORT (a receiver or gpsd's raw NMEA port) or nmea-udp:[HOST:]PORT")
     ves.add_argument("--speed", type=float, default=1.0, help="replay speed, x real time (0 = as fast as possible)")
     ves.add_argument("--encoding", choices=(JSON, MSGPACK), default=JSON)
     offline.add_sim_options(ves)
@@ -100,10 +100,12 @@ def add_parsers(sub) -> None:
 
 def run_vessel_cmd(args) -> int:
     setup_logging(args.log_format)
-    messages = open_source(args.source, offline.sim_config(args) if args.source.startswith("sim") else None)
-    stop = stop_on_signals()
+    stop = stop_on_signals()  # before the source: a live one stops on it while no data flows
+    messages = open_source(args.source, offline.sim_config(args) if args.source.startswith("sim") else None, stop=stop)
+    # a live receiver is published as it comes: pacing by its clock would lag when it runs ahead
+    speed = 0.0 if is_live(args.source) else args.speed
     with _session(args) as session:
-        run_vessel(session, args.id, messages, stop, speed=args.speed, encoding=args.encoding)
+        run_vessel(session, args.id, messages, stop, speed=speed, encoding=args.encoding)
     return 0
 
 

@@ -45,6 +45,7 @@ def add_parser(sub) -> None:
     demo.add_argument("--journal", help="alert journal (default: a temporary file)")
     demo.add_argument("--rrd", default="demo.rrd", help="Rerun recording to write (default demo.rrd)")
     demo.add_argument("--no-rrd", action="store_true", help="write no recording")
+    demo.add_argument("--viewer", metavar="URL", help="stream live to a running Rerun viewer instead, e.g. rerun+http://127.0.0.1:9876/proxy")
     demo.add_argument("--log-format", choices=("text", "json"), default="text")
     demo.set_defaults(run=run_demo)
 
@@ -91,7 +92,8 @@ def _run(args, sessions, journal, hulls, stop) -> int:
     watch, estimator_a, estimator_b, aggregator, fleet, tracer = sessions
     core = aggregator_core(dict(AGGREGATOR_DEFAULTS, journal=journal))
     tracer_stop = threading.Event()  # stops after the others: it records to the end
-    tracing = None if args.no_rrd else threading.Thread(target=run_tracer, args=(tracer, recording(save=args.rrd), tracer_stop), daemon=True)
+    sink = None if args.no_rrd and not args.viewer else recording(connect=args.viewer) if args.viewer else recording(save=args.rrd)
+    tracing = sink and threading.Thread(target=run_tracer, args=(tracer, sink, tracer_stop), daemon=True)
     if tracing:
         tracing.start()
     workers = [
@@ -105,8 +107,8 @@ def _run(args, sessions, journal, hulls, stop) -> int:
     time.sleep(1.0)  # the workers hear each other before the fleet sails
     t0 = time.time()
     configs = fleet_configs(args.vessels, args.duration, t0)
-    print(f"propwatch demo: {args.vessels} vessels for {args.duration:g} s at {args.speed:g}x "
-          f"(otter-2 loses 30 % port thrust at 60 s, otter-4 20 % starboard at 90 s)", flush=True)  # fmt: skip
+    faulty = ", ".join(f"otter-{i + 1} {'; '.join(FAULTS[i])}" for i in sorted(FAULTS) if i < args.vessels) or "none"
+    print(f"propwatch demo: {args.vessels} vessels for {args.duration:g} s at {args.speed:g}x; faults: {faulty}", flush=True)
     finished = [threading.Event() for _ in configs]
     agents = [threading.Thread(target=_sail, args=(fleet, vessel, config, stop, args.speed, done), daemon=True)
               for (vessel, config), done in zip(configs.items(), finished)]  # fmt: skip
@@ -123,7 +125,7 @@ def _run(args, sessions, journal, hulls, stop) -> int:
     if tracing:
         tracer_stop.set()
         tracing.join(timeout=30)
-        print(f"recording: {args.rrd} (open it with: .venv/bin/rerun {args.rrd})")
+        print(f"streamed to {args.viewer}" if args.viewer else f"recording: {args.rrd} (open it with: .venv/bin/rerun {args.rrd})")
     return 0 if status else 1
 
 

@@ -72,3 +72,52 @@ def test_operator_commands_and_a_clean_sigterm(router, tmp_path):
 def test_status_without_an_aggregator_exits_2(router):
     done = run("status", "--connect", router, "--timeout", "1")
     assert done.returncode == 2 and "no aggregator answered" in done.stderr
+
+
+def test_a_vessel_agent_on_a_live_nmea_tcp_receiver(router):
+    import socket
+    import threading
+
+    from schemas.codec import decode
+    from schemas.messages import GnssFix
+
+    log = (Path(__file__).parent / "data" / "nmea" / "signalk-gps.log").read_bytes().splitlines()[:400]
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    server.settimeout(20)
+
+    def serve():  # a receiver: NMEA lines as they come, ten per 50 ms
+        try:
+            conn, _ = server.accept()
+        except OSError:
+            return
+        with conn:
+            for i in range(0, len(log), 10):
+                conn.sendall(b"\r\n".join(log[i : i + 10]) + b"\r\n")
+                time.sleep(0.05)
+            time.sleep(30)  # stays connected and silent until the agent is told to stop
+
+    threading.Thread(target=serve, daemon=True).start()
+    with zenoh.open(zenoh_config(connect=[router])) as watch:
+        fixes = watch.declare_subscriber("fleet/live-1/gnss", zenoh.handlers.FifoChannel(10000))
+        agent = start("vessel", "--connect", router, "--id", "live-1", "--source", f"nmea-tcp:127.0.0.1:{server.getsockname()[1]}")
+        try:
+            got = []
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and len(got) < 50:
+                sample = fixes.try_recv()
+                if sample is None:
+                    time.sleep(0.05)
+                    continue
+                got.append(decode(sample.payload.to_bytes(), str(sample.encoding), GnssFix))
+            assert len(got) >= 50
+            assert all(b.t_s > a.t_s for a, b in zip(got, got[1:]))
+            assert [f.seq for f in got[:3]] == [0, 1, 2]
+        finally:
+            agent.send_signal(signal.SIGTERM)
+            try:
+                assert agent.wait(timeout=5) == 0  # stops although the receiver is silent
+            finally:
+                agent.kill()
+                server.close()

@@ -34,7 +34,8 @@ RERUN = shutil.which("rerun") or str(BIN / "rerun")
 
 
 def read_rrd(path):
-    """{entity path: [(vessel time, {component column: value})]} from every chunk of the file."""
+    """{entity path: [(vessel time, {component column: value})]} from every chunk of the file;
+    static rows (styles, the hull) are left out: they have no vessel time."""
     rows = collections.defaultdict(list)
     for chunk in rr.chunk.RrdReader(str(path)).stream():
         batch = chunk.to_record_batch()
@@ -42,7 +43,8 @@ def read_rrd(path):
         times = batch.column("vessel_time").to_pylist() if "vessel_time" in names else [None] * batch.num_rows
         data = {n: batch.column(n).to_pylist() for n in names if ":" in n}
         for i, t in enumerate(times):
-            rows[chunk.entity_path].append((t, {n: values[i] for n, values in data.items()}))
+            if t is not None:
+                rows[chunk.entity_path].append((t, {n: values[i] for n, values in data.items()}))
     return rows
 
 
@@ -77,9 +79,11 @@ def test_a_fault_run_recorded_by_the_tracer_holds_every_published_estimate(net, 
     net.stop(tracer)
     rows = read_rrd(path)
     base = "/vessels/otter-3"
-    for entity in ("track", "sog", "cog", "body", "body/hull", "body/port_propeller", "loss/port", "loss/stbd",
+    for entity in ("track", "sog", "cog", "body", "body/port_propeller", "loss/port", "loss/stbd",
                    "loss/port_band/upper", "loss/threshold_warning", "loss/threshold_critical", "excitation/port", "alerts"):  # fmt: skip
         assert rows[f"{base}/{entity}"], entity
+    static = {c.entity_path for c in rr.chunk.RrdReader(str(path)).stream() if c.is_static}
+    assert f"{base}/body/hull" in static
     assert len(rows[f"{base}/sog"]) == 600  # one per fix
     published = sorted((f.t_s, f.port_loss) for f in faults())
     recorded = sorted((seconds(t), v["Scalars:scalars"][0]) for t, v in rows[f"{base}/loss/port"])
@@ -135,3 +139,27 @@ def test_live_mode_streams_to_a_headless_viewer_over_grpc(net, tmp_path):
     rows = read_rrd(path)
     assert len(rows["/vessels/live-1/sog"]) == 100
     assert rows["/vessels/live-1/track"]
+
+
+def test_the_tracer_survives_bad_messages(net, tmp_path):
+    import math
+
+    import msgspec
+
+    from schemas.codec import JSON, MSGPACK, encode
+    from schemas.messages import GnssFix
+
+    path = tmp_path / "bad.rrd"
+    tracer = net.start(run_tracer, recording(save=str(path)))
+    sender = net.session()
+    time.sleep(1.0)
+    good = GnssFix(t_s=1000.0, lat_deg=63.43, lon_deg=10.40, sog_mps=1.5, cog_deg=45.0)
+    for payload, encoding in [(b"\x00garbage", JSON), (b'{"t_s": 1}', JSON), (encode(msgspec.structs.replace(good, lat_deg=math.nan), MSGPACK), MSGPACK)]:
+        sender.put("fleet/x/gnss", payload, encoding=zenoh.Encoding(encoding))
+    sender.put("fleet/x/fault", b"[1, 2, 3]", encoding=zenoh.Encoding(JSON))
+    for k in range(5):
+        sender.put("fleet/x/gnss", encode(msgspec.structs.replace(good, t_s=1000.0 + k), JSON), encoding=zenoh.Encoding(JSON))
+    time.sleep(1.5)
+    net.stop(tracer)
+    rows = read_rrd(path)
+    assert len(rows["/vessels/x/sog"]) == 5  # the good ones, and only those

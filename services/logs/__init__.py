@@ -1,15 +1,16 @@
-"""Offline log readers: CSV and NMEA 0183 fix logs -> LogFix records plus a LogReport that
-accounts for every row or sentence (DESIGN.md sections 1 and 7). Pure Python, no network."""
+"""Log readers: CSV and NMEA 0183 fix logs -> LogFix records plus a LogReport that accounts
+for every row or sentence (DESIGN.md sections 1 and 7), and NmeaStream, the NMEA reader fed
+incrementally (live receivers). Pure Python, no network."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from .csvlog import read_csv
-from .nmealog import read_nmea
+from .nmealog import NmeaStream, read_nmea
 from .records import LogFix, LogReport, MissingColumn, NoUsableFix
 
-__all__ = ["LogFix", "LogReport", "MissingColumn", "NoUsableFix", "detect_format", "read_log"]
+__all__ = ["LogFix", "LogReport", "MissingColumn", "NmeaStream", "NoUsableFix", "detect_format", "read_log"]
 
 FORMATS = ("auto", "csv", "nmea")
 

@@ -11,14 +11,21 @@ is equal, opens the next one when later, and is refused (``out_of_order``) when 
 jump back of more than 12 h is taken as midnight rollover. Sentences without a time (VTG, HDT,
 HDG) join the open epoch. Within an epoch the better source wins: position GGA > RMC > GLL,
 speed and course RMC > VTG, heading HDT > HDG, date ZDA > RMC.
+
+One reader, two uses: NmeaStream takes lines (or raw bytes, or datagrams) as they come from a
+receiver and returns each fix once its epoch is complete, with bounded memory; read_nmea is an
+NmeaStream fed a whole file and then flushed (unbounded, waiting for a date as long as it
+takes), so both go through the same per-line function (_read_line) and the same assembly.
 """
 
 from __future__ import annotations
 
 import calendar
+import collections
 import datetime
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -423,38 +430,92 @@ def _decode(kind: str, sentence: bytes) -> _Obs:
 
 
 # ---------------------------------------------------------------------------------------
+# Framing and decoding one physical line: the one path every reader takes
+
+
+def _read_line(line: bytes, report: LogReport, add, max_kinds: int | None = None) -> None:
+    """Count one physical line and each of its records in ``report``; hand every decoded
+    observation to ``add`` (which may refuse it with _Refused). Never raises for content.
+    With ``max_kinds``, ignored sentence types beyond that many distinct ones are counted
+    together under OTHER_KINDS (a stream of garbage must not grow the counter without end)."""
+    report.lines += 1
+    if line.startswith(b"#"):
+        report.records += 1
+        report.ignored[COMMENT] += 1
+        return
+    for piece in _pieces(line):
+        report.records += 1
+        try:
+            address, sentence, trailing_junk = _frame(piece)
+            if trailing_junk:
+                report.records += 1
+                report.rejected[JUNK] += 1
+            if piece[:1] == b"!":  # AIS (!AIVDM, !AIVDO): valid, not ours
+                raise _Ignored(address[2:])
+            if address[0] == "P":  # proprietary ($PASHR, $PFEC...)
+                raise _Ignored(address)
+            if len(address) != 5:
+                raise _Refused(MALFORMED)
+            kind = address[2:]
+            if kind not in USED:
+                raise _Ignored(kind)
+            add(_decode(kind, sentence))
+        except _Refused as refused:
+            report.rejected[refused.reason] += 1
+        except _Ignored as ignored:
+            kind = ignored.kind
+            if max_kinds is not None and kind not in report.ignored and len(report.ignored) >= max_kinds:
+                kind = OTHER_KINDS
+            report.ignored[kind] += 1
+
+
+# ---------------------------------------------------------------------------------------
 # Epoch assembly
 
 
 class _Assembler:
+    """Sentences into epochs, keeping only the open one (the latest); ``add`` returns the
+    epoch that a sentence closed by opening a later one.
+
+    A time of day is put on the day that brings it nearest the open epoch (within 12 h). Given
+    ``now_s`` (a host clock, for a live stream), nearest to where the receiver's clock should
+    have got to by now instead: the same for a stream that keeps coming, and right after a
+    silence of more than 12 h, which a time of day alone cannot tell from going back."""
+
     def __init__(self) -> None:
-        self.epochs: list[_Epoch] = []
+        self.open: _Epoch | None = None
+        self.open_s: float | None = None  # host time of the open epoch's last timed sentence
         self.behind = False  # the last timed sentence was out of order: so are its followers
 
-    def add(self, o: _Obs) -> None:
+    def add(self, o: _Obs, now_s: float | None = None) -> _Epoch | None:
         if o.tod_ms is None:
             if self.behind:
                 raise _Refused(OUT_OF_ORDER)
-            if not self.epochs:
+            if self.open is None:
                 raise _Refused(NO_EPOCH)
-            self.epochs[-1].merge(o)
-            return
-        if not self.epochs:
-            self.epochs.append(_Epoch(o.tod_ms))
+            self.open.merge(o)
+            return None
+        closed = None
+        if self.open is None:
+            self.open = _Epoch(o.tod_ms)
         else:
-            last = self.epochs[-1].key_ms
-            key = (last // _DAY_MS) * _DAY_MS + o.tod_ms
-            if key < last - _HALF_DAY_MS:
+            last = near = self.open.key_ms
+            if now_s is not None and self.open_s is not None:
+                near = last + round((now_s - self.open_s) * 1000.0)
+            key = (near // _DAY_MS) * _DAY_MS + o.tod_ms
+            if key < near - _HALF_DAY_MS:
                 key += _DAY_MS  # back by more than 12 h: past midnight
-            elif key > last + _HALF_DAY_MS:
+            elif key > near + _HALF_DAY_MS:
                 key -= _DAY_MS  # on by more than 12 h: before the last midnight
             if key < last:
                 self.behind = True
                 raise _Refused(OUT_OF_ORDER)
             if key > last:
-                self.epochs.append(_Epoch(key))
+                closed, self.open = self.open, _Epoch(key)
         self.behind = False
-        self.epochs[-1].merge(o)
+        self.open_s = now_s
+        self.open.merge(o)
+        return closed
 
 
 def _enu_velocity(a: _Epoch, b: _Epoch) -> tuple[float, float]:
@@ -468,12 +529,17 @@ def _enu_velocity(a: _Epoch, b: _Epoch) -> tuple[float, float]:
     return math.hypot(north, east) / dt_s, wrap_360(math.degrees(math.atan2(east, north)))
 
 
-def _derive(track: list[_Epoch], i: int) -> tuple[float, float] | None:
-    """Velocity at track[i] from its neighbours (central difference when both are close)."""
+def _needs_neighbours(e: _Epoch) -> bool:
+    """Whether _velocity(e) derives from positions (and so must wait for the next epoch)."""
+    if e.sog is not None and e.cog is not None:
+        return False
+    return not (e.sog is not None and e.sog < STATIONARY_SOG_MPS)
+
+
+def _derive(prev: _Epoch | None, cur: _Epoch, nxt: _Epoch | None) -> tuple[float, float] | None:
+    """Velocity at cur from the positioned epochs either side of it (central difference when
+    both are close)."""
     gap_ms = MAX_DERIVE_GAP_S * 1000.0
-    cur = track[i]
-    prev = track[i - 1] if i > 0 else None
-    nxt = track[i + 1] if i + 1 < len(track) else None
     if prev is not None and cur.key_ms - prev.key_ms > gap_ms:
         prev = None
     if nxt is not None and nxt.key_ms - cur.key_ms > gap_ms:
@@ -483,14 +549,14 @@ def _derive(track: list[_Epoch], i: int) -> tuple[float, float] | None:
     return _enu_velocity(prev or cur, nxt or cur)
 
 
-def _velocity(track: list[_Epoch], i: int) -> tuple[float, float, str | None]:
-    """(sog, cog, what was derived) for track[i]; raises _Refused when there is none."""
-    e = track[i]
+def _velocity(prev: _Epoch | None, e: _Epoch, nxt: _Epoch | None) -> tuple[float, float, str | None]:
+    """(sog, cog, what was derived) for e; raises _Refused when there is none. prev and nxt
+    are the positioned epochs before and after e (None at either end of the track)."""
     if e.sog is not None and e.cog is not None:
         return e.sog, e.cog, None
     if e.sog is not None and e.sog < STATIONARY_SOG_MPS:
         return e.sog, 0.0, "cog_stationary"
-    derived = _derive(track, i)
+    derived = _derive(prev, e, nxt)
     if derived is None:
         raise _Refused(NO_COURSE if e.sog is not None else NO_VELOCITY)
     if e.sog is not None:
@@ -502,106 +568,255 @@ def _velocity(track: list[_Epoch], i: int) -> tuple[float, float, str | None]:
     return derived[0], derived[1], "sog_cog"
 
 
-def _bases(epochs: list[_Epoch]) -> list[float] | None:
-    """Per epoch, the UTC epoch second of day index 0, from the nearest date before it (or
-    the first date, for epochs before any); None when the log never gives a date."""
-    bases: list[float | None] = []
-    base = None
-    for e in epochs:
+# ---------------------------------------------------------------------------------------
+# The reader: incremental, and read_nmea is this fed a whole file
+
+DATE_WAIT_S = 10.0
+"""A stream holds its first fixes this long (receiver time) for a date to date them with;
+after that it stays on relative time for good, so that t_s never jumps."""
+
+MAX_HELD = 1000
+"""At most this many fixes are held waiting for a date, whatever DATE_WAIT_S says."""
+
+MAX_KINDS = 256
+"""Distinct ignored sentence types a bounded stream counts one by one; the rest go under
+OTHER_KINDS."""
+
+KEEP_DERIVED = 1000
+"""A bounded stream's ``report.derived_fixes`` keeps the indices of only the latest ones."""
+
+OTHER_KINDS = "(other)"  # not an NMEA address, so it never collides with one
+
+MAX_LINE_BYTES = 4096
+"""feed_bytes() ends a line that grows this long without a line end (NMEA allows 82)."""
+
+
+class NmeaStream:
+    """NMEA 0183 read incrementally: feed it lines (or raw bytes), get back the fixes that
+    became complete.
+
+    The same framing, decoding and epoch assembly as read_nmea (which is this class fed a
+    whole file, then flushed, unbounded). A fix comes out when its epoch is complete (a later
+    epoch has started) and, when its speed or course must be derived from positions, once
+    the next positioned epoch is complete too or has started more than MAX_DERIVE_GAP_S
+    later: one epoch late, two for GGA-only epochs. A date dates every fix from its epoch on
+    and is carried forward. Fixes before the first date are held until it comes: in a
+    bounded stream (the default) for at most ``date_wait_s`` of receiver time (and MAX_HELD
+    fixes); then the stream goes to relative time (t_s from 0 at the first fix) for good.
+
+    Bounded (``bounded=True``), the stream keeps a fixed amount of state however long it
+    runs: the open epoch, one epoch waiting for its successor, the last positioned epoch,
+    and the held fixes; the report's ignored-type counter and derived_fixes list are capped
+    (MAX_KINDS, KEEP_DERIVED). ``bounded=False`` and ``date_wait_s=None`` are read_nmea's.
+
+    ``clock`` (e.g. time.monotonic, for a live stream) lets a time of day that comes after a
+    silence of more than 12 h be put on the right day (see _Assembler); without it, as in
+    read_nmea, a time of day is taken within 12 h of the last one.
+
+    Never raises for content: every line and record is counted in ``report`` (a LogReport)
+    exactly as read_nmea counts them.
+    """
+
+    def __init__(self, name: str = "<stream>", *, date_wait_s: float | None = DATE_WAIT_S, bounded: bool = True,
+                 clock: Callable[[], float] | None = None):  # fmt: skip
+        self.report = LogReport(path=name, format="nmea")
+        self._bounded = bounded
+        if bounded:
+            self.report.derived_fixes = collections.deque(maxlen=KEEP_DERIVED)
+        self._date_wait_ms = None if date_wait_s is None else date_wait_s * 1000.0
+        self._max_kinds = MAX_KINDS if bounded else None
+        self._assembler = _Assembler()
+        self._clock = clock
+        self._prev: _Epoch | None = None  # the last positioned epoch given its velocity
+        self._pending: tuple[_Epoch, float | None] | None = None  # waits for the next one
+        self._held: collections.deque = collections.deque()  # fixes waiting for a date
+        self._base: float | None = None  # UTC epoch second of day index 0, from the last date
+        self._first_base: float | None = None
+        self._relative = False  # committed to relative time
+        self._t0_ms: int | None = None
+        self._last_t_s: float | None = None
+        self._out: list[LogFix] = []
+        self._partial = b""  # feed_bytes: the line not ended yet
+        self._skip_lf = False  # feed_bytes: the last line ended in '\r'; a '\n' next is its
+        self._flushed = False
+
+    # -- input ------------------------------------------------------------------------
+
+    def feed(self, line: bytes) -> list[LogFix]:
+        """One physical line (its line end may be left on). Returns the fixes completed."""
+        self._line(line)
+        return self._take()
+
+    def feed_bytes(self, data: bytes) -> list[LogFix]:
+        """A chunk of a byte stream (TCP, serial): split into lines as bytes.splitlines()
+        splits a file ('\\n', '\\r', '\\r\\n', also across chunks); the unfinished last line
+        waits for the next chunk (or end_line())."""
+        if self._skip_lf and data:
+            if data[:1] == b"\n":
+                data = data[1:]
+            self._skip_lf = False
+        if not data:
+            return self._take()
+        lines = (self._partial + data).splitlines(keepends=True)
+        self._partial = b""
+        if not lines[-1].endswith((b"\n", b"\r")):
+            self._partial = lines.pop()
+        elif lines[-1].endswith(b"\r"):
+            self._skip_lf = True
+        for line in lines:
+            self._line(line[:-2] if line.endswith(b"\r\n") else line[:-1])
+        if len(self._partial) >= MAX_LINE_BYTES:
+            self._line(self._partial)
+            self._partial = b""
+        return self._take()
+
+    def end_line(self) -> list[LogFix]:
+        """The byte stream broke (connection dropped, datagram over): the unfinished line, if
+        any, is a line of its own, not the start of the next chunk's."""
+        self._end_line()
+        return self._take()
+
+    def _end_line(self) -> None:
+        partial, self._partial, self._skip_lf = self._partial, b"", False
+        if partial:
+            self._line(partial)
+
+    def feed_datagram(self, data: bytes) -> list[LogFix]:
+        """One datagram of one or more lines; its end ends its last line."""
+        fixes = self.feed_bytes(data)
+        return fixes + self.end_line()
+
+    def flush(self) -> list[LogFix]:
+        """End of the stream: the open epoch is complete, nothing waits for a successor or a
+        date any more. The stream takes no input after this."""
+        if not self._flushed:
+            self._end_line()
+            self._flushed = True
+            closed, self._assembler.open = self._assembler.open, None
+            if closed is not None:
+                self._complete(closed)
+            if self._pending is not None:
+                self._finalize(*self._pending, None)
+                self._pending = None
+            if self._first_base is None:
+                self._relative = True  # no date anywhere: relative time, as read_nmea
+            self._release()
+        return self._take()
+
+    @property
+    def backlog(self) -> int:
+        """Epochs held in memory: the open one, one waiting for its successor, the fixes
+        waiting for a date."""
+        return (self._assembler.open is not None) + (self._pending is not None) + len(self._held)
+
+    # -- assembly -----------------------------------------------------------------------
+
+    def _line(self, line: bytes) -> None:
+        if self._flushed:
+            raise RuntimeError("NmeaStream fed after flush()")
+        _read_line(line, self.report, self._add, self._max_kinds)
+
+    def _take(self) -> list[LogFix]:
+        out, self._out = self._out, []
+        return out
+
+    def _add(self, o: _Obs) -> None:
+        closed = self._assembler.add(o, None if self._clock is None else self._clock())
+        if closed is not None:
+            self._complete(closed)
+
+    def _complete(self, e: _Epoch) -> None:
+        """e will not change any more (a later epoch has started, or the stream ended)."""
         if e.date is not None:
             midnight = calendar.timegm(e.date.timetuple())
-            base = midnight - (e.key_ms // _DAY_MS) * 86400.0
-        bases.append(base)
-    first = next((b for b in bases if b is not None), None)
-    if first is None:
-        return None
-    return [first if b is None else b for b in bases]
-
-
-def _assemble(epochs: list[_Epoch], report: LogReport) -> list[LogFix]:
-    bases = _bases(epochs)
-    report.epoch_time = bases is not None
-    track, track_base = [], []
-    for e, base in zip(epochs, bases or [0.0] * len(epochs)):
+            self._base = midnight - (e.key_ms // _DAY_MS) * 86400.0
+            if self._first_base is None:
+                self._first_base = self._base
         if e.lat is None:
-            report.rejected[UNPOSITIONED_EPOCH] += e.n
+            self.report.rejected[UNPOSITIONED_EPOCH] += e.n
         else:
-            track.append(e)
-            track_base.append(base)
-    fixes: list[LogFix] = []
-    t0_ms = None
-    for i, e in enumerate(track):
-        try:
-            sog, cog, derived = _velocity(track, i)
-            if bases is not None:
-                t_s = track_base[i] + e.key_ms / 1000.0
+            if self._pending is not None:
+                self._finalize(*self._pending, e)
+                self._pending = None
+            if _needs_neighbours(e):
+                self._pending = (e, self._base)
             else:
-                t0_ms = e.key_ms if t0_ms is None else t0_ms
-                t_s = (e.key_ms - t0_ms) / 1000.0
-            if fixes and t_s <= fixes[-1].t_s:
-                raise _Refused(OUT_OF_ORDER_DATE)
-        except _Refused as refused:
-            report.rejected[refused.reason] += e.n
-            continue
-        if derived:
-            report.derived[derived] += 1
-            report.derived_fixes.append(len(fixes))
-        report.used += e.n
-        fixes.append(
-            LogFix(
-                t_s=t_s,
-                lat_deg=e.lat,
-                lon_deg=e.lon,
-                sog_mps=sog,
-                cog_deg=cog,
-                heading_deg=e.heading,
-                fix=e.fix,
-                hdop=e.hdop,
-                sats=e.sats,
+                self._finalize(e, self._base, None)
+        open_ = self._assembler.open
+        if self._pending is not None and open_ is not None:
+            if open_.key_ms - self._pending[0].key_ms > MAX_DERIVE_GAP_S * 1000.0:
+                self._finalize(*self._pending, None)  # the next positioned epoch, if any,
+                self._pending = None  # is too far on to derive from
+        now_ms = e.key_ms if open_ is None else open_.key_ms
+        if (
+            self._held
+            and self._first_base is None
+            and not self._relative
+            and (
+                (self._date_wait_ms is not None and now_ms - self._held[0][0].key_ms > self._date_wait_ms)
+                or (self._bounded and len(self._held) > MAX_HELD)
             )
-        )
-    return fixes
+        ):
+            self._relative = True
+        self._release()
 
+    def _finalize(self, e: _Epoch, base: float | None, nxt: _Epoch | None) -> None:
+        """e's velocity, from the last positioned epoch and nxt; e then queues for its time."""
+        prev, self._prev = self._prev, e
+        try:
+            sog, cog, derived = _velocity(prev, e, nxt)
+        except _Refused as refused:
+            self.report.rejected[refused.reason] += e.n
+            return
+        self._held.append((e, base, sog, cog, derived))
 
-# ---------------------------------------------------------------------------------------
+    def _release(self) -> None:
+        """Emit the queued fixes, once their time base is known."""
+        if self._first_base is None and not self._relative:
+            return
+        self.report.epoch_time = not self._relative
+        report = self.report
+        while self._held:
+            e, base, sog, cog, derived = self._held.popleft()
+            if self._relative:
+                if self._t0_ms is None:
+                    self._t0_ms = e.key_ms
+                t_s = (e.key_ms - self._t0_ms) / 1000.0
+            else:
+                t_s = (self._first_base if base is None else base) + e.key_ms / 1000.0
+            if self._last_t_s is not None and t_s <= self._last_t_s:
+                report.rejected[OUT_OF_ORDER_DATE] += e.n
+                continue
+            if derived:
+                report.derived[derived] += 1
+                report.derived_fixes.append(report.fixes)
+            report.used += e.n
+            report.fixes += 1
+            self._last_t_s = t_s
+            self._out.append(
+                LogFix(
+                    t_s=t_s,
+                    lat_deg=e.lat,
+                    lon_deg=e.lon,
+                    sog_mps=sog,
+                    cog_deg=cog,
+                    heading_deg=e.heading,
+                    fix=e.fix,
+                    hdop=e.hdop,
+                    sats=e.sats,
+                )
+            )
 
 
 def read_nmea(path: str | Path) -> tuple[list[LogFix], LogReport]:
     """Read an NMEA 0183 log. Never raises for bad content; raises NoUsableFix when the file
     gives no fix at all (and OSError when it cannot be read)."""
     path = str(path)
-    report = LogReport(path=path, format="nmea")
-    assembler = _Assembler()
-    lines = Path(path).read_bytes().splitlines()
-    report.lines = len(lines)
-    for line in lines:
-        if line.startswith(b"#"):
-            report.records += 1
-            report.ignored[COMMENT] += 1
-            continue
-        for piece in _pieces(line):
-            report.records += 1
-            try:
-                address, sentence, trailing_junk = _frame(piece)
-                if trailing_junk:
-                    report.records += 1
-                    report.rejected[JUNK] += 1
-                if piece[:1] == b"!":  # AIS (!AIVDM, !AIVDO): valid, not ours
-                    raise _Ignored(address[2:])
-                if address[0] == "P":  # proprietary ($PASHR, $PFEC...)
-                    raise _Ignored(address)
-                if len(address) != 5:
-                    raise _Refused(MALFORMED)
-                kind = address[2:]
-                if kind not in USED:
-                    raise _Ignored(kind)
-                assembler.add(_decode(kind, sentence))
-            except _Refused as refused:
-                report.rejected[refused.reason] += 1
-            except _Ignored as ignored:
-                report.ignored[ignored.kind] += 1
-    fixes = _assemble(assembler.epochs, report)
-    report.fixes = len(fixes)
+    stream = NmeaStream(path, date_wait_s=None, bounded=False)
+    fixes: list[LogFix] = []
+    for line in Path(path).read_bytes().splitlines():
+        fixes += stream.feed(line)
+    fixes += stream.flush()
     if not fixes:
-        raise NoUsableFix.for_report(report)
-    return fixes, report
+        raise NoUsableFix.for_report(stream.report)
+    return fixes, stream.report

@@ -27,6 +27,12 @@ TRACK_POINTS = 300  # fixes in the recent-track line
 HULL_HALF_SIZE = (1.0, 0.54, 0.2)  # m: forward, starboard, up
 PROPELLER_AT = {"port": (-1.0, 0.395, -0.15), "stbd": (-1.0, -0.395, -0.15)}  # body x fwd, y left
 LEVELS = {"critical": "ERROR", "warning": "WARN"}
+SERIES_STYLE = {  # (colour, width): port blue, stbd orange, their bands pale, thresholds loud
+    "port": ((31, 119, 180), 2.0), "stbd": ((255, 127, 14), 2.0),
+    "port_band/upper": ((160, 190, 220), 1.0), "port_band/lower": ((160, 190, 220), 1.0),
+    "stbd_band/upper": ((250, 200, 150), 1.0), "stbd_band/lower": ((250, 200, 150), 1.0),
+    "threshold_warning": ((230, 160, 0), 1.5), "threshold_critical": ((220, 30, 30), 1.5),
+}  # fmt: skip
 
 
 def loss_colour(loss: float) -> tuple[int, int, int]:
@@ -96,7 +102,11 @@ class FleetLogger:
 
     def blueprint(self) -> rrb.Blueprint:
         """The fleet map, the 3D fleet, and per vessel its port and stbd losses with thresholds."""
-        series = [rrb.TimeSeriesView(origin=f"vessels/{v}/loss", name=f"{v} loss") for v in self.vessels]
+        series = [
+            rrb.TimeSeriesView(origin=f"vessels/{v}/loss", name=f"{v} loss", axis_y=rrb.ScalarAxis(range=(-0.1, 0.6)),
+                               plot_legend=rrb.PlotLegend(corner="RightTop"))
+            for v in self.vessels
+        ]  # fmt: skip
         return rrb.Blueprint(
             rrb.Horizontal(
                 rrb.Vertical(rrb.MapView(origin="vessels", name="fleet"), rrb.Spatial3DView(origin="vessels", name="fleet 3D", contents="vessels/*/body/**")),
@@ -104,6 +114,7 @@ class FleetLogger:
                 rrb.TextLogView(origin="alerts", name="alerts"),
                 column_shares=[2, 2, 1],
             ),
+            rrb.TimePanel(timeline=TIMELINE, play_state="following"),
             collapse_panels=True,
         )
 
@@ -113,8 +124,8 @@ class FleetLogger:
             return
         self._track[vessel] = collections.deque(maxlen=TRACK_POINTS)
         self.vessels.append(vessel)
-        self.rec.log(f"vessels/{vessel}/loss/threshold_warning", rr.SeriesLines(colors=[230, 160, 0], names="warning"), static=True)
-        self.rec.log(f"vessels/{vessel}/loss/threshold_critical", rr.SeriesLines(colors=[220, 30, 30], names="critical"), static=True)
+        for name, (colour, width) in SERIES_STYLE.items():
+            self.rec.log(f"vessels/{vessel}/loss/{name}", rr.SeriesLines(colors=[colour], widths=[width], names=[name]), static=True)
         self.rec.log(f"vessels/{vessel}/body/hull", rr.Boxes3D(half_sizes=[HULL_HALF_SIZE], colors=[(200, 200, 210)]), static=True)
         self.rec.send_blueprint(self.blueprint())  # a vessel that appears later joins the layout
 
