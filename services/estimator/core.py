@@ -114,11 +114,14 @@ class EstimatorCore:
         except (BadKey, DecodeError):
             pass  # not ours to judge: the aggregator counts what it cannot read
 
+    def _accept(self, key: str, topic: str, payload: bytes, encoding: str, kind: type):
+        """(vessel, message) for a sample of a vessel we own that decodes and is finite."""
+        vessel = self._vessel(key, topic)
+        message = self._decode(vessel, payload, encoding, kind) if vessel is not None else None
+        return (vessel, message) if message is not None else (None, None)
+
     def ingest_command(self, key: str, payload: bytes, encoding: str) -> None:
-        vessel = self._vessel(key, "propulsion")
-        if vessel is None:
-            return
-        cmd = self._decode(vessel, payload, encoding, PropulsionCommand)
+        vessel, cmd = self._accept(key, "propulsion", payload, encoding, PropulsionCommand)
         if cmd is None:
             return
         state = self.vessels[vessel]
@@ -133,10 +136,7 @@ class EstimatorCore:
             state.dirty = True  # counted in the twin's rejections
 
     def ingest_fix(self, key: str, payload: bytes, encoding: str, wall_s: float) -> None:
-        vessel = self._vessel(key, "gnss")
-        if vessel is None:
-            return
-        fix = self._decode(vessel, payload, encoding, GnssFix)
+        vessel, fix = self._accept(key, "gnss", payload, encoding, GnssFix)
         if fix is None:
             return
         state = self.vessels[vessel]
