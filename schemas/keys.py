@@ -16,7 +16,7 @@ nothing that a key expression gives meaning to (`/`, `*`, `$`, `@`, `#`, `?`) ca
 
 import re
 
-VESSEL_ID = re.compile(r"^[a-z0-9][a-z0-9-]{0,62}$")
+VESSEL_ID = re.compile(r"[a-z0-9][a-z0-9-]{0,62}")  # fullmatch: "$" would let a trailing newline in
 TOPICS = ("gnss", "propulsion", "alive", "fault", "health", "alert", "status")
 FLEET_STATUS = "fleet/status"
 WORKERS = "propwatch/workers"
@@ -31,7 +31,7 @@ class BadKey(ValueError):
 
 
 def check_vessel_id(vessel: str) -> str:
-    if not isinstance(vessel, str) or not VESSEL_ID.match(vessel):
+    if not isinstance(vessel, str) or not VESSEL_ID.fullmatch(vessel):
         raise BadKey("bad_vessel_id", f"vessel id must be lowercase letters, digits and '-' (max 63), got {vessel!r}")
     return vessel
 

@@ -122,6 +122,10 @@ def _run(args, sessions, journal, hulls, stop) -> int:
     _print_alerts(alerts, t0, printed)
     status = query_status(watch)
     print(fleet_table(status) if status else "no fleet status (aggregator did not answer)")
+    stop.set()  # the services leave their loops and undeclare before their sessions close
+    for thread in workers:
+        thread.join(timeout=10)
+    core.journal.close()
     if tracing:
         tracer_stop.set()
         tracing.join(timeout=30)

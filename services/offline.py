@@ -2,6 +2,7 @@
 
 import csv
 import json
+from collections import Counter
 import math
 import sys
 from pathlib import Path
@@ -154,7 +155,7 @@ def run_analyze(args) -> int:
         write_rrd(args.rrd, vessel, result)
     if args.json:
         out = result.to_json(vessel)
-        out["fixes"] = {"read": report.fixes, "used": result.fixes_used, "rejected": dict(report.rejected) | dict(result.rejected)}
+        out["fixes"] = {"read": report.fixes, "used": result.fixes_used, "rejected": dict(Counter(report.rejected) + Counter(result.rejected))}
         print(json.dumps(out, default=_json_default))
         return 0
     _print_report(vessel, args.log, report, result)
@@ -194,7 +195,7 @@ def _print_report(vessel, path, report, result) -> None:
     t0 = result.trace[0]["t_s"]
     print(f"{vessel}: {path} ({report.format}), {result.duration_s:.0f} s, model {result.model}"
           f"{' (GNSS only: cannot see a fault on a steady leg)' if result.model == 'kinematic' else ''}")  # fmt: skip
-    rejected = dict(report.rejected) | {k: v for k, v in result.rejected.items()}
+    rejected = dict(Counter(report.rejected) + Counter(result.rejected))
     print(f"fixes: {report.fixes} read, {result.fixes_used} used; rejected: {rejected or 'none'}")
     if result.calibration:
         print(result.calibration.summary())

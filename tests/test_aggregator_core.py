@@ -132,3 +132,18 @@ def test_status_lists_vessels_with_their_active_alerts(journal):
     assert [v.vessel for v in status.vessels] == ["v1", "v2"]
     assert [a.state for a in status.vessels[0].alerts] == ["firing"] and status.vessels[1].alerts == []
     assert [v.vessel for v in core.status(2000.0, "v2").vessels] == ["v2"]
+
+
+def test_a_restart_does_not_raise_estimator_reset_again_and_restored_vessels_can_go_stale(tmp_path):
+    path = str(tmp_path / "alerts.sqlite")
+    first = AggregatorCore(Journal(path))
+    feed(first, [(0.3, 0.0)] * 12)
+    first.on_health(health(12.0, resets=0), 1012.0)
+    assert states(first.on_health(health(13.0, resets=3), 1013.0))[-1] == ("estimator_reset", None, "warning", "firing")
+    first.journal.close()
+    again = AggregatorCore(Journal(path), stale_s=5.0, started_wall_s=2000.0)
+    assert again.on_health(health(14.0, resets=3), 2000.5) == []  # the same three resets: a baseline
+    out = again.tick(2006.0)  # nothing heard of it since the restart: it goes stale
+    assert ("link_lost", None, "warning", "stale") in states(out)
+    assert ("propeller_loss", "port", "warning", "stale") in states(out)
+    again.journal.close()

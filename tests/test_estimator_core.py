@@ -44,7 +44,7 @@ def test_commands_switch_a_vessel_to_the_otter_model_with_its_hull_file(tmp_path
     (tmp_path / "v1.toml").write_text(params_to_toml(OtterParams(d_u_nspm=90.0)))
     core = EstimatorCore("a", HullStore(str(tmp_path)))
     cmd = PropulsionCommand(t_s=0.0, port_rpm_cmd=690.0, stbd_rpm_cmd=690.0)
-    core.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON)
+    core.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON, 0.0)
     for k in range(30):
         put_fix(core, "v1", 0.2 * k)
     out = core.step(10.0)
@@ -56,14 +56,14 @@ def test_commands_switch_a_vessel_to_the_otter_model_with_its_hull_file(tmp_path
 def test_a_taken_over_vessel_warm_starts_from_the_last_published_estimate():
     donor = EstimatorCore("b")
     cmd = PropulsionCommand(t_s=0.0, port_rpm_cmd=690.0, stbd_rpm_cmd=690.0)
-    donor.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON)
+    donor.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON, 0.0)
     put_fix(donor, "v1", 0.0)
     donor.step(0.0)
     last = donor.fault_message("v1", donor.vessels["v1"].estimate)
     last = msgspec.structs.replace(last, port_loss=0.31, stbd_loss=0.02)
     heir = EstimatorCore("a")
     heir.ingest_fault("fleet/v1/fault", encode(last, JSON), JSON)
-    heir.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON)
+    heir.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON, 5.0)
     put_fix(heir, "v1", 5.0)
     heir.step(5.0)
     assert heir.vessels["v1"].estimate.theta == {"port": 0.31, "stbd": 0.02}
@@ -73,14 +73,44 @@ def test_health_counts_lost_fixes_and_every_rejection():
     core = EstimatorCore("a")
     put_fix(core, "v1", 0.0)
     put_fix(core, "v1", 1.0)  # seq 0 -> 5: four lost
-    put_fix(core, "v1", 0.5)  # older than the last: refused by the twin
+    core.step(1.0)
+    put_fix(core, "v1", 0.5)  # older than the last one stepped: refused by the twin
     core.ingest_fix("fleet/v1/gnss", b"junk", JSON, 2.0)
+    put_fix(core, "v1", 1e6, wall=2.0)  # a day and more past our clock
     core.ingest_fix("fleet/bad id/gnss", b"{}", JSON, 2.0)
     out = core.step(2.0)
     health = [m for _, m in out if not isinstance(m, FaultEstimate)][-1]
     assert health.link.lost_by_seq == 4
-    assert health.rejected == {"out_of_order": 1, "undecodable": 1}
+    assert health.rejected == {"out_of_order": 1, "undecodable": 1, "future_timestamp": 1}
     assert core.bad_keys == {"bad_vessel_id": 1}
+
+
+def test_a_backlog_applies_each_command_to_the_fixes_after_it():
+    """Commands and fixes that arrive together (a link coming back) are taken in vessel time:
+    each fix gets the thrust of the command in force before it, as if they came one by one."""
+    def final_state(batched: bool):
+        core = EstimatorCore("a")
+        for k in range(15):
+            rpm = 300.0 + 40.0 * k
+            cmd = PropulsionCommand(t_s=0.2 * k, port_rpm_cmd=rpm, stbd_rpm_cmd=rpm)
+            core.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON, 0.0)
+            put_fix(core, "v1", 0.2 * k + 0.1)
+            if not batched:
+                core.step(0.0)
+        core.step(0.0)
+        twin = core.fleet.twins["v1"]
+        return twin.bank.x[twin.slot].copy()  # depends on every step's thrust
+
+    assert final_state(True) == pytest.approx(final_state(False), rel=1e-12, abs=1e-12)
+
+
+def test_vessels_silent_for_long_are_forgotten():
+    core = EstimatorCore("a", evict_after_s=100.0)
+    put_fix(core, "v1", 0.0, wall=0.0)
+    core.step(0.0)
+    assert "v1" in core.vessels
+    core.step(101.0)
+    assert "v1" not in core.vessels and "v1" not in core.fleet.twins
 
 
 def test_settings_flags_beat_env_beat_file(tmp_path, monkeypatch):
@@ -112,7 +142,7 @@ def test_a_vessel_without_a_hull_file_is_learned_online_then_judged():
         if topic == "gnss":
             core.ingest_fix("fleet/v1/gnss", encode(message, JSON), JSON, t)
         else:
-            core.ingest_command("fleet/v1/propulsion", encode(message, JSON), JSON)
+            core.ingest_command("fleet/v1/propulsion", encode(message, JSON), JSON, t)
         faults += [m for _, m in core.step(t) if isinstance(m, FaultEstimate)]
     t0 = log["t_s"][0]
     learning = [f for f in faults if f.t_s - t0 < 119.0]

@@ -193,11 +193,12 @@ def test_bad_messages_are_counted_by_reason_and_the_worker_serves_the_others(net
         (encode(msgspec.structs.replace(good, sog_mps=math.nan), MSGPACK), MSGPACK),
         (encode(msgspec.structs.replace(good, lat_deg=95.0), JSON), JSON),
         (encode(good, JSON), JSON),
-        (encode(msgspec.structs.replace(good, t_s=999.0), JSON), JSON),  # older than the last
         (encode(good, JSON), "text/plain"),
     ]
     for payload, encoding in sends:
         sender.put(key, payload, encoding=zenoh.Encoding(encoding))
+    time.sleep(0.5)  # the good fix is stepped; a late one in the same batch would be sorted in
+    sender.put(key, encode(msgspec.structs.replace(good, t_s=999.0), JSON), encoding=zenoh.Encoding(JSON))
     sender.put("fleet/Not-A-Vessel/gnss", encode(good, JSON), encoding=zenoh.Encoding(JSON))
 
     def reasons():

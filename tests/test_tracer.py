@@ -157,6 +157,7 @@ def test_the_tracer_survives_bad_messages(net, tmp_path):
     for payload, encoding in [(b"\x00garbage", JSON), (b'{"t_s": 1}', JSON), (encode(msgspec.structs.replace(good, lat_deg=math.nan), MSGPACK), MSGPACK)]:
         sender.put("fleet/x/gnss", payload, encoding=zenoh.Encoding(encoding))
     sender.put("fleet/x/fault", b"[1, 2, 3]", encoding=zenoh.Encoding(JSON))
+    sender.put("fleet/x/gnss", encode(msgspec.structs.replace(good, lat_deg=90.0), JSON), encoding=zenoh.Encoding(JSON))
     for k in range(5):
         sender.put("fleet/x/gnss", encode(msgspec.structs.replace(good, t_s=1000.0 + k), JSON), encoding=zenoh.Encoding(JSON))
     time.sleep(1.5)

@@ -135,3 +135,33 @@ def test_a_step_that_blows_up_is_reported_as_reset_and_the_twin_recovers():
     assert all(math.isfinite(v) for v in est.state.values())
     later = [twin.feed(1.2 + 0.2 * k, 63.43, 10.40, 1.0, 0.0, inputs=(0.0, 0.0)) for k in range(1, 80)]
     assert later[-1].status == "no_excitation"  # judged again after warm-up (and nothing moves)
+
+
+def test_a_fix_at_a_pole_is_refused_not_a_crash():
+    twin = Twin()
+    with pytest.raises(FixRejected, match="lat_out_of_range"):
+        twin.feed(1.0, 90.0, 10.0, 1.0, 0.0)
+
+
+def test_one_bogus_future_fix_does_not_lock_the_vessel_out():
+    twin = Twin()
+    twin.feed(100.0, 63.43, 10.40, 1.0, 0.0)
+    twin.feed(4e9, 63.43, 10.40, 1.0, 0.0)  # a receiver glitch, year 2096
+    refused = 0
+    for k in range(1, 40):
+        try:
+            twin.feed(100.0 + 0.2 * k, 63.43 + 1e-6 * k, 10.40, 1.0, 0.0)
+        except FixRejected:
+            refused += 1
+    assert refused == 24 and twin.rejections["clock_restart"] == 1
+    assert twin.rejections["out_of_order"] == 24
+
+
+def test_a_command_dated_far_ahead_is_refused():
+    twin = Twin(TwinConfig(model="otter"))
+    twin.feed(10.0, 63.43, 10.40, 1.5, 0.0, commands=(690.0, 690.0))
+    with pytest.raises(FixRejected, match="command_time_ahead"):
+        twin.command(10.0 + 3600.0, 900.0, 900.0)
+    twin.command(10.1, 0.0, 0.0)
+    est = twin.feed(10.2, 63.43, 10.40, 1.5, 0.0)
+    assert est.inputs["thrust_port_n"] < 50.0  # the shafts slow on the real command

@@ -16,6 +16,7 @@ Every transition is appended to the journal before it is returned for publishing
 journal's active alerts are restored, so a restart raises nothing twice.
 """
 
+import time
 from dataclasses import dataclass, field
 
 from schemas.messages import Alert, FaultEstimate, FleetStatus, VesselHealth, VesselStatus
@@ -36,20 +37,21 @@ class VesselView:
     stale: bool = False
     link_lost: bool = False
     estimate: FaultEstimate | None = None
-    resets: int = 0
+    resets: int | None = None  # the estimator's reset count last seen (None: no health yet)
     reset_fired_t_s: float | None = None
     trackers: dict[str, AlertTracker] = field(default_factory=dict)
 
 
 class AggregatorCore:
     def __init__(self, journal: Journal, rules: list[AlertRule] | None = None, stale_s: float = 10.0,
-                 link_lost_s: float = 60.0, clear_s: float = 10.0, silenced=()) -> None:  # fmt: skip
+                 link_lost_s: float = 60.0, clear_s: float = 10.0, silenced=(), started_wall_s: float | None = None) -> None:  # fmt: skip
         self.journal = journal
         self.rules = rules or default_rules()
         self.stale_s, self.link_lost_s, self.clear_s = stale_s, link_lost_s, clear_s
         self.silenced = set(silenced)
         self.vessels: dict[str, VesselView] = {}
         self.active: dict[str, Alert] = {a.alert_id: a for a in journal.active()}
+        self._started_wall_s = time.time() if started_wall_s is None else started_wall_s
         for alert in self.active.values():
             self._restore(alert)
 
@@ -63,6 +65,8 @@ class AggregatorCore:
 
     def _restore(self, alert: Alert) -> None:
         view = self._view(alert.vessel)
+        if view.last_fix_wall_s is None:  # a vessel that died while we were down must go stale too
+            view.last_fix_wall_s = self._started_wall_s
         tracker = view.trackers.get(alert.alert_id)
         if tracker is not None:
             tracker.restore("firing" if alert.state == "stale" else alert.state, alert.since_s)
@@ -120,6 +124,8 @@ class AggregatorCore:
         degraded = health.gnss.fix == "none" or (health.gnss.hdop is not None and health.gnss.hdop > HDOP_DEGRADED)
         tracker = view.trackers[alert_id(health.vessel, "gnss_degraded", None, "warning")]
         out += self._track(health.vessel, tracker, health.t_s, 1.0 if degraded else 0.0, True, wall_s)
+        if view.resets is None:  # the first health after a (re)start is the baseline, not a reset
+            view.resets = health.resets
         if health.resets > view.resets:
             view.reset_fired_t_s = health.t_s
             out.append(self._emit(health.vessel, "estimator_reset", None, "warning", "firing", health.resets, 1, health.t_s, health.t_s, wall_s))

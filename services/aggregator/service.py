@@ -55,11 +55,18 @@ def run_aggregator(session: zenoh.Session, core: AggregatorCore, stop, poll_s: f
                     publish(core.on_alive(vessel, sample.kind == zenoh.SampleKind.PUT, now))
             for channel, kind, handler in ((faults, FaultEstimate, core.on_fault), (health, VesselHealth, core.on_health)):
                 for sample in drain(channel):
+                    vessel = vessel_of(sample.key_expr)
+                    if vessel is None:
+                        continue
                     try:
                         message = decode(sample.payload.to_bytes(), str(sample.encoding), kind)
                     except DecodeError as error:
                         refused[error.reason] += 1
                         burst.warning(error.reason, f"refused {kind.__name__} on {sample.key_expr}: {error}")
+                        continue
+                    if message.vessel != vessel:  # the key says who it is; a payload that disagrees is refused
+                        refused["vessel_mismatch"] += 1
+                        burst.warning("vessel_mismatch", f"refused {kind.__name__} on {sample.key_expr}: names {message.vessel!r}")
                         continue
                     publish(handler(message, now))
             publish(core.tick(now))

@@ -28,6 +28,8 @@ from services.twin.isolation import split_losses
 from services.twin.twin import FixRejected, TwinConfig
 
 RATE_WINDOW_S = 10.0
+MAX_AHEAD_OF_WALL_S = 86400.0  # replays run ahead of the wall clock, but not by a day
+EVICT_AFTER_S = 3600.0  # wall seconds without an accepted fix before a vessel is forgotten
 
 log = logging.getLogger("propwatch.estimator")
 
@@ -50,11 +52,14 @@ class VesselState:
     learning: list = field(default_factory=list)  # fixes collected to learn the hull from
     dirty: bool = False  # something to report (a rejection, say) since the last health
     last_health_wall_s: float = -math.inf
+    resets_before: int = 0  # filter resets of twins this vessel had before its current one
 
 
 class EstimatorCore:
-    def __init__(self, worker: str, hulls: HullStore | None = None, publish_period_s: float = 1.0, learn_s: float = 0.0) -> None:
+    def __init__(self, worker: str, hulls: HullStore | None = None, publish_period_s: float = 1.0, learn_s: float = 0.0,
+                 evict_after_s: float = EVICT_AFTER_S) -> None:  # fmt: skip
         self.worker = worker
+        self.evict_after_s = evict_after_s
         self.learn_s = learn_s
         self.hulls = hulls or HullStore(None)
         self.publish_period_s = publish_period_s
@@ -75,7 +80,7 @@ class EstimatorCore:
         self.workers = set(workers) | {self.worker}
         gone = [v for v in self.vessels if not self.owns(v)]
         for vessel in gone:
-            self.fleet.remove(vessel)
+            self._retire_twin(vessel)
             del self.vessels[vessel]
         return gone
 
@@ -120,14 +125,29 @@ class EstimatorCore:
         message = self._decode(vessel, payload, encoding, kind) if vessel is not None else None
         return (vessel, message) if message is not None else (None, None)
 
-    def ingest_command(self, key: str, payload: bytes, encoding: str) -> None:
+    def _too_far_ahead(self, vessel: str, t_s: float, wall_s: float) -> bool:
+        """A vessel time more than a day past our clock is a broken receiver, not a vessel."""
+        if t_s > wall_s + MAX_AHEAD_OF_WALL_S:
+            self.vessels[vessel].rejected["future_timestamp"] += 1
+            self.vessels[vessel].dirty = True
+            return True
+        return False
+
+    def ingest_command(self, key: str, payload: bytes, encoding: str, wall_s: float) -> None:
         vessel, cmd = self._accept(key, "propulsion", payload, encoding, PropulsionCommand)
-        if cmd is None:
-            return
+        if cmd is not None and not self._too_far_ahead(vessel, cmd.t_s, wall_s):
+            self._queue.append((vessel, cmd, wall_s))
+
+    def ingest_fix(self, key: str, payload: bytes, encoding: str, wall_s: float) -> None:
+        vessel, fix = self._accept(key, "gnss", payload, encoding, GnssFix)
+        if fix is not None and not self._too_far_ahead(vessel, fix.t_s, wall_s):
+            self._queue.append((vessel, fix, wall_s))
+
+    def _apply_command(self, vessel: str, cmd: PropulsionCommand) -> None:
         state = self.vessels[vessel]
         if state.model != "otter":  # commands arrive: the command-aware twin takes over
             state.model = "otter"
-            self.fleet.remove(vessel)
+            self._retire_twin(vessel)
         twin = self._twin(vessel)
         try:
             twin.command(cmd.t_s, cmd.port_rpm_cmd, cmd.stbd_rpm_cmd)
@@ -135,10 +155,8 @@ class EstimatorCore:
         except FixRejected:
             state.dirty = True  # counted in the twin's rejections
 
-    def ingest_fix(self, key: str, payload: bytes, encoding: str, wall_s: float) -> None:
-        vessel, fix = self._accept(key, "gnss", payload, encoding, GnssFix)
-        if fix is None:
-            return
+    def _accepted_fix(self, vessel: str, fix: GnssFix, wall_s: float) -> None:
+        """Link health, from fixes the twin took (a refused one says nothing of the link)."""
         state = self.vessels[vessel]
         latency = wall_s - fix.t_s  # meaningful only when the vessel's clock and ours agree
         state.latency_s = latency if -5.0 < latency < 3600.0 else None
@@ -148,9 +166,15 @@ class EstimatorCore:
                 state.lost_by_seq += fix.seq - state.last_seq - 1
             state.last_seq = max(fix.seq, state.last_seq if state.last_seq is not None else fix.seq)
         state.gnss = GnssQuality(fix=fix.fix, hdop=fix.hdop, sats=fix.sats)
-        self._twin(vessel)
-        self._queue.append((vessel, {"t_s": fix.t_s, "lat_deg": fix.lat_deg, "lon_deg": fix.lon_deg,
-                                     "sog_mps": fix.sog_mps, "cog_deg": fix.cog_deg}))  # fmt: skip
+
+    def _retire_twin(self, vessel: str) -> None:
+        """Drop a vessel's twin, keeping its counts in the vessel's health."""
+        twin = self.fleet.twins.get(vessel)
+        if twin is not None:
+            state = self.vessels[vessel]
+            state.rejected.update(twin.rejections)
+            state.resets_before += twin.resets
+            self.fleet.remove(vessel)
 
     def _twin(self, vessel: str):
         twin = self.fleet.twins.get(vessel)
@@ -173,12 +197,42 @@ class EstimatorCore:
         a period of wall time) for a vessel with only rejections to report."""
         queue, self._queue = self._queue, []
         out, published = [], set()
-        batch = [(v, kw) for v, kw in queue if v in self.fleet.twins]
-        for (_, fix), (vessel, result) in zip(batch, self.fleet.feed(batch)):
+        # Per vessel, commands and fixes in vessel-time order (a command applies from its t_s);
+        # fixes of many vessels are stepped together between the commands that separate them.
+        queue.sort(key=lambda item: (item[1].t_s, isinstance(item[1], GnssFix)))
+        batch, in_batch = [], set()
+        for vessel, message, wall in queue:
+            if vessel not in self.vessels:
+                continue  # handed over meanwhile
+            if isinstance(message, PropulsionCommand):
+                if vessel in in_batch:
+                    self._step_batch(batch, out, published)
+                    batch, in_batch = [], set()
+                self._apply_command(vessel, message)
+            else:
+                self._twin(vessel)
+                batch.append((vessel, message, wall))
+                in_batch.add(vessel)
+        self._step_batch(batch, out, published)
+        for vessel, state in list(self.vessels.items()):
+            if state.last_fix_wall_s is not None and wall_s - state.last_fix_wall_s > self.evict_after_s:
+                self._retire_twin(vessel)  # silent for long: its memory goes, a return starts over
+                del self.vessels[vessel]
+                continue
+            if vessel in published or (state.dirty and wall_s - state.last_health_wall_s >= self.publish_period_s):
+                out.append((vessel, self.health_message(vessel, wall_s)))
+                state.dirty, state.last_health_wall_s = False, wall_s
+        return out
+
+    def _step_batch(self, batch, out, published) -> None:
+        items = [(v, {"t_s": f.t_s, "lat_deg": f.lat_deg, "lon_deg": f.lon_deg, "sog_mps": f.sog_mps, "cog_deg": f.cog_deg})
+                 for v, f, _ in batch]  # fmt: skip
+        for (_, kwargs), (vessel, fix, wall), (_, result) in zip(items, batch, self.fleet.feed(items)):
             state = self.vessels[vessel]
             state.dirty = True
             if isinstance(result, FixRejected):
                 continue  # counted in the twin's rejections
+            self._accepted_fix(vessel, fix, wall)
             self.processed_fixes += 1
             state.fixes += 1
             state.fix_times.append(result.t_s)
@@ -188,12 +242,7 @@ class EstimatorCore:
                 out.append((vessel, self.fault_message(vessel, result)))
                 published.add(vessel)
             if state.hull == "learning":  # after publishing: this estimate is still the book hull's
-                self._learn(vessel, state, fix)
-        for vessel, state in self.vessels.items():
-            if vessel in published or (state.dirty and wall_s - state.last_health_wall_s >= self.publish_period_s):
-                out.append((vessel, self.health_message(vessel, wall_s)))
-                state.dirty, state.last_health_wall_s = False, wall_s
-        return out
+                self._learn(vessel, state, kwargs)
 
     def _learn(self, vessel: str, state: VesselState, fix: dict) -> None:
         """Collect a healthy fix; once learn_s are in, fit the hull and restart on it."""
@@ -208,6 +257,7 @@ class EstimatorCore:
             state.learning = []
             return
         state.hull, state.learning = "learned", []
+        self._retire_twin(vessel)
         twin = self.fleet.add(vessel, TwinConfig(model="otter", hull=hull))
         t, port, stbd = state.last_command
         twin.command(t, port, stbd)
@@ -248,7 +298,7 @@ class EstimatorCore:
             estimator_status=est.status if est is not None else "warming_up",
             model=state.model,  # type: ignore[arg-type]
             hull=state.hull,  # type: ignore[arg-type]
-            resets=twin.resets if twin is not None else 0,
+            resets=state.resets_before + (twin.resets if twin is not None else 0),
             rejected=dict(rejected),
             worker=self.worker,
         )

@@ -50,10 +50,10 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
                 continue
             for sample in drain(faults):
                 core.ingest_fault(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
+            now = time.time()
             for sample in drain(commands):
                 busy = True
-                core.ingest_command(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
-            now = time.time()
+                core.ingest_command(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
             for sample in drain(gnss):
                 busy = True
                 core.ingest_fix(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)

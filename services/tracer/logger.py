@@ -54,6 +54,8 @@ class FleetLogger:
 
     # --- inputs -----------------------------------------------------------------------
     def fix(self, vessel: str, t_s: float, lat_deg: float, lon_deg: float, sog_mps: float, cog_deg: float) -> None:
+        if not (abs(lat_deg) < 90.0 and abs(lon_deg) <= 180.0):
+            raise ValueError(f"no map position for lat {lat_deg}, lon {lon_deg}")
         self._join(vessel)
         self._points[vessel].append((t_s, lat_deg, lon_deg))
         self._track[vessel].append((lat_deg, lon_deg))

@@ -69,7 +69,10 @@ def run_tracer(session: zenoh.Session, rec: rr.RecordingStream, stop, flush_s: f
                 if not finite_fields(message):
                     burst.warning("non_finite", f"not traced: {sample.key_expr}: NaN or inf")
                     continue
-                handle(fleet, topic, vessel, message)
+                try:
+                    handle(fleet, topic, vessel, message)
+                except ValueError as error:  # e.g. a fix at a pole: no map frame there
+                    burst.warning("unplottable", f"not traced: {sample.key_expr}: {error}")
             if time.monotonic() >= next_flush:
                 fleet.flush()
                 next_flush = time.monotonic() + flush_s

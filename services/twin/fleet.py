@@ -57,6 +57,10 @@ class Fleet:
             except FixRejected as rejected:
                 results[i] = (vessel, rejected)
                 continue
+            except Exception as error:  # a bug of ours costs this one fix, never the batch
+                twin.rejections["internal_error"] += 1
+                results[i] = (vessel, FixRejected("internal_error", repr(error)))
+                continue
             if pending.needs_step:
                 steps.setdefault(id(twin.bank), []).append((i, pending))
             else:

@@ -25,6 +25,8 @@ Status = Literal["warming_up", "ok", "no_excitation", "reset"]
 
 MAX_SOG_MPS = 30.0
 MAX_RPM = 3000.0  # a command beyond this is garbage, not a fast motor (the Otter saturates ~993)
+CLOCK_RESTART_AFTER = 25  # fixes in a row older than the last: the clock moved back, start over
+MAX_COMMAND_LEAD_S = 60.0  # a command dated further ahead of the newest fix is garbage
 
 # Tuning at GNSS rates (DESIGN 3.3b): R from receiver noise (1 m, 0.05 m/s, 1 deg), Q small,
 # lambda 0.985, no online adaptation (it lets R grow without bound). A direction counts as
@@ -131,6 +133,7 @@ class Twin:
         self._t_last: float | None = None
         self._fixes_since_start = 0
         self._t_start = -math.inf  # vessel time of the last (re)start
+        self._behind = 0  # fixes in a row older than the last
         self._n_cmd: np.ndarray | None = None  # the shaft command in force (port, stbd), rad/s
         self._shaft_radps = np.zeros(2)  # the shafts' speed at _t_shaft
         self._t_shaft = -math.inf
@@ -144,6 +147,8 @@ class Twin:
         """A propulsion command (commanded shaft speeds, rpm) in force from t_s on."""
         try:
             self._validate_command((port_rpm_cmd, stbd_rpm_cmd))
+            if not math.isfinite(t_s) or (self._t_last is not None and t_s > self._t_last + MAX_COMMAND_LEAD_S):
+                raise FixRejected("command_time_ahead", f"command at {t_s} is past the newest fix {self._t_last} + {MAX_COMMAND_LEAD_S} s")
         except FixRejected as rejected:
             self.rejections[rejected.reason] += 1
             raise
@@ -267,8 +272,8 @@ class Twin:
         values = (t_s, lat_deg, lon_deg, sog_mps, cog_deg)
         if not _all_finite(values):
             raise FixRejected("non_finite", f"fix values must be finite numbers, got {values}")
-        if abs(lat_deg) > 90.0:
-            raise FixRejected("lat_out_of_range", f"|lat| > 90: {lat_deg}")
+        if abs(lat_deg) >= 90.0:  # no tangent frame at a pole (and no Otter sails there)
+            raise FixRejected("lat_out_of_range", f"|lat| >= 90: {lat_deg}")
         if abs(lon_deg) > 180.0:
             raise FixRejected("lon_out_of_range", f"|lon| > 180: {lon_deg}")
         if not 0.0 <= sog_mps <= MAX_SOG_MPS:
@@ -282,7 +287,20 @@ class Twin:
             if t_s == self._t_last:
                 raise FixRejected("repeated_timestamp", f"t_s {t_s} repeats the last fix")
             if t_s < self._t_last:
-                raise FixRejected("out_of_order", f"t_s {t_s} is older than the last fix {self._t_last}")
+                self._behind += 1
+                if self._behind < CLOCK_RESTART_AFTER:
+                    raise FixRejected("out_of_order", f"t_s {t_s} is older than the last fix {self._t_last}")
+                # one bogus future fix (or a receiver clock reset) must not lock the vessel out
+                self.rejections["clock_restart"] += 1
+                self._restart_clock(t_s)
+        self._behind = 0
+
+    def _restart_clock(self, t_s: float) -> None:
+        """Take t_s as the vessel's time from now on: inputs and shafts start over (the filter
+        restarts its state on this fix; what it learned of the faults stays)."""
+        self._inputs = GnssInputEstimator(self.config.inputs)
+        self._t_last, self._behind = None, 0
+        self._t_shaft, self._thrust_sum, self._thrust_time_s = t_s, np.zeros(2), 0.0
 
     def _validate_command(self, rpm) -> None:
         if len(rpm) != 2 or not _all_finite(rpm):
