@@ -67,3 +67,16 @@ def test_otter_damping_matches_the_ode_it_solves():
         r -= h * (p.d_r_nms + p.d_rr_nms2 * abs(r)) * r / p.m33_kgm2
         u -= h * p.d_u_nspm * u / p.m11_kg
     assert out[4] == pytest.approx(r, rel=1e-4) and out[2] == pytest.approx(u, rel=1e-4)
+
+
+@pytest.mark.parametrize("dt", [0.2, 1.0])
+def test_a_steady_turn_settles_at_the_continuous_equilibrium(dt):
+    # l dT = d_r r + d_rr |r| r at equilibrium; the discrete model must not overstate it
+    model, p = OtterModel(), OtterParams()
+    diff = 4.0  # N of thrust difference
+    a, b, c = p.d_rr_nms2, p.d_r_nms, -p.lever_m * diff
+    r_eq = (-b + np.sqrt(b * b - 4 * a * c)) / (2 * a)
+    x = np.array([[0.0, 0.0, 1.5, 0.0, 0.0]])
+    for _ in range(int(120 / dt)):
+        x = plant_step(model, x, np.array([[60.0 + diff / 2, 60.0 - diff / 2]]), np.zeros((1, 2)), np.array([dt]))
+    assert x[0, 4] == pytest.approx(r_eq, rel=0.03 if dt <= 0.2 else 0.2)  # measured: 1 %, 16 %

@@ -85,10 +85,14 @@ class OtterModel:
     Discretised over dt without the step-size limit of Euler (explicit Euler on the quadratic
     yaw damping diverges once |r| > m33 / (dt d_rr): 0.5 rad/s at 5 Hz, 0.1 rad/s at 1 Hz):
     surge exactly for thrust held over dt, U+ = E_u U + (1 - E_u)(T + b) / d_u with
-    E_u = exp(-d_u dt / m11); yaw by splitting, first the exact solution of the damping alone,
-    r_d = E_r r / (1 + d_rr |r| g) with E_r = exp(-d_r dt / m33) and g = (1 - E_r) / d_r
-    (-> dt / m33 as d_r -> 0; d_r may be negative on a learned hull), then the moment's
-    impulse dt l (T_port - T_stbd) / m33.
+    E_u = exp(-d_u dt / m11); yaw by Strang splitting: half the moment's impulse
+    c = dt l (T_port - T_stbd) / m33, then the exact solution of the damping alone,
+    g(r) = E_r r / (1 + d_rr |r| h) with E_r = exp(-d_r dt / m33) and h = (1 - E_r) / d_r
+    (-> dt / m33 as d_r -> 0; d_r may be negative on a learned hull), then the other half.
+    Linear in u as the filter needs: r+ = g(r) + (1 + g'(r)) c / 2. A steady turn then settles
+    within 3 % of the continuous equilibrium at 5 Hz and 16 % high at 1 Hz (adding the whole
+    impulse after the damping was 17-27 % high at 5 Hz, 2-2.8x at 1 Hz). The course advances
+    by the mean rate, psi+ = psi + dt (r + r+) / 2.
     """
 
     name = "otter"
@@ -115,22 +119,25 @@ class OtterModel:
         a_r = d_r * dt_s / m33
         e_r = np.exp(-a_r)
         small = np.abs(a_r) < 1e-9
-        g_r = np.where(small, dt_s / m33, -np.expm1(-a_r) / np.where(small, 1.0, d_r))
-        denom = 1.0 + d_rr * np.abs(rate) * g_r
+        h_r = np.where(small, dt_s / m33, -np.expm1(-a_r) / np.where(small, 1.0, d_r))
+        denom = 1.0 + d_rr * np.abs(rate) * h_r
+        damped = e_r * rate / denom  # g(r)
+        slope = e_r / denom**2  # g'(r)
         fx = x.copy()
         fx[:, 0] += speed * dt_cos
         fx[:, 1] += speed * dt_sin
         fx[:, 2] = e_u * speed + g_u * bias
-        fx[:, 3] += dt_s * rate
-        fx[:, 4] = e_r * rate / denom
+        fx[:, 3] += 0.5 * dt_s * (rate + damped)
+        fx[:, 4] = damped
         F = np.tile(np.eye(5).ravel(), (len(x), 1))
         F[:, self._F_ENTRIES] = np.stack(
-            (dt_cos, -speed * dt_sin, dt_sin, speed * dt_cos, e_u, dt_s, e_r / denom**2), axis=1
+            (dt_cos, -speed * dt_sin, dt_sin, speed * dt_cos, e_u, 0.5 * dt_s * (1.0 + slope), slope), axis=1
         )
         B = np.zeros((len(x), 5, 2))
         B[:, 2, :] = g_u[:, None]
-        B[:, 4, 0] = dt_s * lever / m33
-        B[:, 4, 1] = -B[:, 4, 0]
+        yaw = 0.5 * (1.0 + slope) * dt_s * lever / m33  # the impulse, half before and half after the damping
+        B[:, 4, 0], B[:, 4, 1] = yaw, -yaw
+        B[:, 3, :] = 0.5 * dt_s[:, None] * B[:, 4, :]
         return fx, F.reshape(-1, 5, 5), B
 
     # (0,2) (0,3) (1,2) (1,3) (2,2) (3,4) (4,4) of the flattened 5 x 5
