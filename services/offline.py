@@ -166,7 +166,7 @@ def write_rrd(path: str, vessel: str, result) -> None:
     """The tracer's entities for an offline run (vessel time from the log)."""
     import rerun as rr
 
-    from services.tracer.logger import FleetLogger
+    from services.tracer.logger import FleetLogger, alert_text
 
     rec = rr.RecordingStream("propwatch", recording_id=f"propwatch-analyze-{vessel}")
     rec.save(path)
@@ -176,10 +176,9 @@ def write_rrd(path: str, vessel: str, result) -> None:
         fleet.estimate(vessel, row["t_s"], row["port_loss"], row["stbd_loss"], row["port_loss_std"],
                        row["stbd_loss_std"], row["port_excitation"], row["stbd_excitation"])  # fmt: skip
     for a in result.alerts:
-        side = f" {a['side']}" if a["side"] else ""
-        fleet.alert(vessel, a["t_s"], f"{a['level']} {a['kind']}{side} firing (value {a['value']:.3f})", a["level"], "firing")
+        fleet.alert(vessel, a["t_s"], alert_text(a["level"], a["kind"], a["side"], "firing", a["value"]), a["level"], "firing")
         if a["cleared_s"] is not None:
-            fleet.alert(vessel, a["cleared_s"], f"{a['level']} {a['kind']}{side} resolved", a["level"], "resolved")
+            fleet.alert(vessel, a["cleared_s"], alert_text(a["level"], a["kind"], a["side"], "resolved"), a["level"], "resolved")
     fleet.flush()
     rec.send_blueprint(fleet.blueprint())
     rec.disconnect()

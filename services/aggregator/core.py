@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 from schemas.messages import Alert, FaultEstimate, FleetStatus, VesselHealth, VesselStatus
 from services.aggregator.journal import Journal
-from services.twin.alerting import AlertRule, AlertTracker, default_rules
+from services.twin.alerting import AlertRule, AlertTracker, default_rules, rule_input
 
 HDOP_DEGRADED = 5.0
 
@@ -107,14 +107,10 @@ class AggregatorCore:
         view.estimate = est
         out = []
         for tracker in view.trackers.values():
-            rule = tracker.rule
-            if rule.kind == "propeller_loss":
-                value = est.port_one_sided if rule.side == "port" else est.stbd_one_sided
-                excited = est.port_excited if rule.side == "port" else est.stbd_excited
-            elif rule.kind == "propulsion_efficiency":
-                value, excited = est.common_loss, est.port_excited and est.stbd_excited
-            else:
+            if tracker.rule.kind not in ("propeller_loss", "propulsion_efficiency"):
                 continue
+            value, excited = rule_input(tracker.rule, est.port_one_sided, est.stbd_one_sided, est.common_loss,
+                                        est.port_excited, est.stbd_excited)  # fmt: skip
             out += self._track(est.vessel, tracker, est.t_s, value, excited, wall_s)
         return out
 

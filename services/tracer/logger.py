@@ -35,6 +35,12 @@ SERIES_STYLE = {  # (colour, width): port blue, stbd orange, their bands pale, t
 }  # fmt: skip
 
 
+def alert_text(level: str, kind: str, side: str | None, state: str, value: float | None = None) -> str:
+    """The line an alert transition gets in the log."""
+    text = f"{level} {kind}{' ' + side if side else ''} {state}"
+    return text if value is None else f"{text} (value {value:.3f})"
+
+
 def loss_colour(loss: float) -> tuple[int, int, int]:
     """Green at 0, yellow at 0.15, red from 0.4 on."""
     x = min(max(loss, 0.0), 0.4) / 0.4

@@ -16,7 +16,7 @@ from schemas.codec import DecodeError, decode, finite_fields
 from schemas.keys import BadKey, parse_vessel_key
 from schemas.messages import Alert, FaultEstimate, GnssFix
 from services.runtime import BurstLog, drain
-from services.tracer.logger import FleetLogger
+from services.tracer.logger import FleetLogger, alert_text
 
 log = logging.getLogger("propwatch.tracer")
 
@@ -43,8 +43,8 @@ def handle(fleet: FleetLogger, topic: str, vessel: str, message) -> None:
         fleet.estimate(vessel, message.t_s, message.port_loss, message.stbd_loss, message.port_loss_std,
                        message.stbd_loss_std, message.port_excitation, message.stbd_excitation)  # fmt: skip
     else:
-        side = f" {message.side}" if message.side else ""
-        fleet.alert(vessel, message.t_s, f"{message.level} {message.kind}{side} {message.state} (value {message.value:.3f})", message.level, message.state)
+        text = alert_text(message.level, message.kind, message.side, message.state, message.value)
+        fleet.alert(vessel, message.t_s, text, message.level, message.state)
 
 
 def run_tracer(session: zenoh.Session, rec: rr.RecordingStream, stop, flush_s: float = 0.5, poll_s: float = 0.02) -> None:

@@ -34,6 +34,15 @@ def default_rules(warning: float = 0.15, critical: float = 0.40, for_s: float = 
     return rules
 
 
+def rule_input(rule: AlertRule, port_one_sided: float, stbd_one_sided: float, common: float,
+               port_excited: bool, stbd_excited: bool) -> tuple[float, bool]:  # fmt: skip
+    """The (value, excited) a loss rule judges: a side's one-sided loss, or the common loss,
+    which needs both sides excited."""
+    if rule.kind == "propeller_loss":
+        return (port_one_sided, port_excited) if rule.side == "port" else (stbd_one_sided, stbd_excited)
+    return common, port_excited and stbd_excited
+
+
 @dataclass(frozen=True, slots=True)
 class Transition:
     rule: AlertRule

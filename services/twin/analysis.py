@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.twin.alerting import AlertTracker, default_rules
+from services.twin.alerting import AlertTracker, default_rules, rule_input
 from services.twin.calibration import Calibration, calibrate
 from services.twin.isolation import split_losses
 from services.twin.otter_params import OtterParams
@@ -101,10 +101,7 @@ def analyze(fixes, model: str = "auto", hull: OtterParams = OtterParams(), learn
         })  # fmt: skip
         for tracker in trackers:
             rule = tracker.rule
-            if rule.kind == "propeller_loss":
-                value, seen = getattr(split, rule.side), excited[rule.side]
-            else:
-                value, seen = split.common, excited["port"] and excited["stbd"]
+            value, seen = rule_input(rule, split.port, split.stbd, split.common, excited["port"], excited["stbd"])
             transition = tracker.update(est.t_s, value, seen)
             if transition is None:
                 continue
