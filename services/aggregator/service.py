@@ -11,7 +11,8 @@ from schemas.codec import JSON, DecodeError, decode, encode
 from schemas.keys import FLEET_STATUS, BadKey, all_vessels, parse_vessel_key, vessel_key
 from schemas.messages import FaultEstimate, VesselHealth
 from services.aggregator.core import AggregatorCore
-from services.runtime import BurstLog, drain
+from services.burstlog import BurstLog
+from services.runtime import drain
 
 log = logging.getLogger("propwatch.aggregator")
 

@@ -22,6 +22,7 @@ from schemas.keys import BadKey, parse_vessel_key
 from schemas.messages import FaultEstimate, GnssFix, GnssQuality, LinkHealth, PropulsionCommand, VesselHealth
 from services.estimator.hulls import HullStore
 from services.estimator.rendezvous import owner
+from services.burstlog import BurstLog
 from services.twin.calibration import calibrate
 from services.twin.fleet import Fleet
 from services.twin.isolation import split_losses
@@ -67,6 +68,7 @@ class EstimatorCore:
         self.fleet = Fleet()
         self.vessels: dict[str, VesselState] = {}
         self.bad_keys = collections.Counter()  # samples whose key names no valid vessel
+        self._burst = BurstLog(log)  # every refusal is counted; each kind is logged once per burst
         self.last_published: dict[str, FaultEstimate] = {}  # any worker's, for warm starts
         self._queue: list[tuple[str, dict]] = []
         self.processed_fixes = 0
@@ -90,6 +92,7 @@ class EstimatorCore:
             vessel, got = parse_vessel_key(key)
         except BadKey as bad:
             self.bad_keys[bad.reason] += 1
+            self._burst.warning(bad.reason, f"refused a sample on {key}: {bad}")
             return None
         if got != topic or not self.owns(vessel):
             return None
@@ -104,10 +107,12 @@ class EstimatorCore:
         except DecodeError as error:
             state.rejected[error.reason] += 1
             state.dirty = True
+            self._burst.warning(f"{vessel}/{error.reason}", f"vessel {vessel}: refused {kind.__name__}: {error}")
             return None
         if not finite_fields(message):
             state.rejected["non_finite"] += 1
             state.dirty = True
+            self._burst.warning(f"{vessel}/non_finite", f"vessel {vessel}: refused {kind.__name__} with NaN or inf")
             return None
         return message
 
@@ -130,6 +135,7 @@ class EstimatorCore:
         if t_s > wall_s + MAX_AHEAD_OF_WALL_S:
             self.vessels[vessel].rejected["future_timestamp"] += 1
             self.vessels[vessel].dirty = True
+            self._burst.warning(f"{vessel}/future_timestamp", f"vessel {vessel}: refused t_s {t_s}, a day past our clock")
             return True
         return False
 
@@ -230,8 +236,9 @@ class EstimatorCore:
         for (_, kwargs), (vessel, fix, wall), (_, result) in zip(items, batch, self.fleet.feed(items)):
             state = self.vessels[vessel]
             state.dirty = True
-            if isinstance(result, FixRejected):
-                continue  # counted in the twin's rejections
+            if isinstance(result, FixRejected):  # counted in the twin's rejections
+                self._burst.warning(f"{vessel}/{result.reason}", f"vessel {vessel}: refused a fix: {result}")
+                continue
             self._accepted_fix(vessel, fix, wall)
             self.processed_fixes += 1
             state.fixes += 1

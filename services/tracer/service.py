@@ -15,7 +15,8 @@ import zenoh
 from schemas.codec import DecodeError, decode, finite_fields
 from schemas.keys import BadKey, parse_vessel_key
 from schemas.messages import Alert, FaultEstimate, GnssFix
-from services.runtime import BurstLog, drain
+from services.burstlog import BurstLog
+from services.runtime import drain
 from services.tracer.logger import FleetLogger, alert_text
 
 log = logging.getLogger("propwatch.tracer")
