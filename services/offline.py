@@ -146,6 +146,7 @@ def run_analyze(args) -> int:
     hull = _hull(args.params)
     result = analyze(fixes, model=choose_model(fixes, args.model), hull=hull, learn_s=args.learn)
     vessel = args.vessel or Path(args.log).stem
+    rejected = dict(Counter(report.rejected) + Counter(result.rejected))  # the reader's and the twin's
     if args.trace:
         with open(args.trace, "w", newline="") as f:
             writer = csv.DictWriter(f, TRACE_COLUMNS)
@@ -155,10 +156,10 @@ def run_analyze(args) -> int:
         write_rrd(args.rrd, vessel, result)
     if args.json:
         out = result.to_json(vessel)
-        out["fixes"] = {"read": report.fixes, "used": result.fixes_used, "rejected": dict(Counter(report.rejected) + Counter(result.rejected))}
+        out["fixes"] = {"read": report.fixes, "used": result.fixes_used, "rejected": rejected}
         print(json.dumps(out, default=_json_default))
         return 0
-    _print_report(vessel, args.log, report, result)
+    _print_report(vessel, args.log, report, result, rejected)
     return 0
 
 
@@ -190,11 +191,10 @@ def _json_default(value):
     return msgspec.to_builtins(value)
 
 
-def _print_report(vessel, path, report, result) -> None:
+def _print_report(vessel, path, report, result, rejected: dict) -> None:
     t0 = result.trace[0]["t_s"]
     print(f"{vessel}: {path} ({report.format}), {result.duration_s:.0f} s, model {result.model}"
           f"{' (GNSS only: cannot see a fault on a steady leg)' if result.model == 'kinematic' else ''}")  # fmt: skip
-    rejected = dict(Counter(report.rejected) + Counter(result.rejected))
     print(f"fixes: {report.fixes} read, {result.fixes_used} used; rejected: {rejected or 'none'}")
     if result.calibration:
         print(result.calibration.summary())

@@ -129,7 +129,7 @@ def test_a_step_that_blows_up_is_reported_as_reset_and_the_twin_recovers():
     twin = Twin()
     for k in range(1, 5):
         twin.feed(0.2 * k, 63.43, 10.40, 1.0, 0.0, inputs=(0.0, 0.0))
-    twin._bank.P[:] = np.nan  # nothing a vessel can send gets here; the guard is the last line
+    twin.bank.P[:] = np.nan  # nothing a vessel can send gets here; the guard is the last line
     est = twin.feed(1.2, 63.43, 10.40, 1.0, 0.0, inputs=(0.0, 0.0))
     assert est.status == "reset" and twin.resets == 1
     assert all(math.isfinite(v) for v in est.state.values())

@@ -33,7 +33,6 @@ def alert_id(vessel: str, kind: str, side: str | None, level: str) -> str:
 @dataclass
 class VesselView:
     last_fix_wall_s: float | None = None
-    alive: bool | None = None  # liveliness token seen / gone
     stale: bool = False
     link_lost: bool = False
     estimate: FaultEstimate | None = None
@@ -97,7 +96,6 @@ class AggregatorCore:
 
     def on_alive(self, vessel: str, alive: bool, wall_s: float) -> list[Alert]:
         view = self._view(vessel)
-        view.alive = alive
         if not alive and not view.stale:
             return self._go_stale(vessel, view, wall_s)
         return []

@@ -70,7 +70,7 @@ class EstimatorCore:
         self.bad_keys = collections.Counter()  # samples whose key names no valid vessel
         self._burst = BurstLog(log)  # every refusal is counted; each kind is logged once per burst
         self.last_published: dict[str, FaultEstimate] = {}  # any worker's, for warm starts
-        self._queue: list[tuple[str, dict]] = []
+        self._queue: list[tuple[str, GnssFix | PropulsionCommand, float]] = []  # (vessel, message, arrival wall s)
         self.processed_fixes = 0
 
     # --- membership -------------------------------------------------------------------
@@ -82,8 +82,7 @@ class EstimatorCore:
         self.workers = set(workers) | {self.worker}
         gone = [v for v in self.vessels if not self.owns(v)]
         for vessel in gone:
-            self._retire_twin(vessel)
-            del self.vessels[vessel]
+            self._forget(vessel)
         return gone
 
     # --- edge -------------------------------------------------------------------------
@@ -100,19 +99,22 @@ class EstimatorCore:
             self.vessels[vessel] = VesselState()
         return vessel
 
-    def _decode(self, vessel: str, payload: bytes, encoding: str, kind: type):
+    def _refuse(self, vessel: str, reason: str, detail: str) -> None:
+        """Count a refusal in the vessel's health (reported at the next health) and log it once
+        per burst."""
         state = self.vessels[vessel]
+        state.rejected[reason] += 1
+        state.dirty = True
+        self._burst.warning(f"{vessel}/{reason}", f"vessel {vessel}: refused {detail}")
+
+    def _decode(self, vessel: str, payload: bytes, encoding: str, kind: type):
         try:
             message = decode(payload, encoding, kind)
         except DecodeError as error:
-            state.rejected[error.reason] += 1
-            state.dirty = True
-            self._burst.warning(f"{vessel}/{error.reason}", f"vessel {vessel}: refused {kind.__name__}: {error}")
+            self._refuse(vessel, error.reason, f"{kind.__name__}: {error}")
             return None
         if not finite_fields(message):
-            state.rejected["non_finite"] += 1
-            state.dirty = True
-            self._burst.warning(f"{vessel}/non_finite", f"vessel {vessel}: refused {kind.__name__} with NaN or inf")
+            self._refuse(vessel, "non_finite", f"{kind.__name__} with NaN or inf")
             return None
         return message
 
@@ -133,9 +135,7 @@ class EstimatorCore:
     def _too_far_ahead(self, vessel: str, t_s: float, wall_s: float) -> bool:
         """A vessel time more than a day past our clock is a broken receiver, not a vessel."""
         if t_s > wall_s + MAX_AHEAD_OF_WALL_S:
-            self.vessels[vessel].rejected["future_timestamp"] += 1
-            self.vessels[vessel].dirty = True
-            self._burst.warning(f"{vessel}/future_timestamp", f"vessel {vessel}: refused t_s {t_s}, a day past our clock")
+            self._refuse(vessel, "future_timestamp", f"t_s {t_s}, a day past our clock")
             return True
         return False
 
@@ -172,6 +172,11 @@ class EstimatorCore:
                 state.lost_by_seq += fix.seq - state.last_seq - 1
             state.last_seq = max(fix.seq, state.last_seq if state.last_seq is not None else fix.seq)
         state.gnss = GnssQuality(fix=fix.fix, hdop=fix.hdop, sats=fix.sats)
+
+    def _forget(self, vessel: str) -> None:
+        """Drop everything about a vessel (handed over, or silent for long)."""
+        self._retire_twin(vessel)
+        del self.vessels[vessel]
 
     def _retire_twin(self, vessel: str) -> None:
         """Drop a vessel's twin, keeping its counts in the vessel's health."""
@@ -222,8 +227,7 @@ class EstimatorCore:
         self._step_batch(batch, out, published)
         for vessel, state in list(self.vessels.items()):
             if state.last_fix_wall_s is not None and wall_s - state.last_fix_wall_s > self.evict_after_s:
-                self._retire_twin(vessel)  # silent for long: its memory goes, a return starts over
-                del self.vessels[vessel]
+                self._forget(vessel)  # silent for long: its memory goes, a return starts over
                 continue
             if vessel in published or (state.dirty and wall_s - state.last_health_wall_s >= self.publish_period_s):
                 out.append((vessel, self.health_message(vessel, wall_s)))

@@ -126,7 +126,6 @@ class Twin:
         elif self.bank.model.name != self.config.model or self.bank.config != self.config.tuning:
             raise ValueError("a shared bank must run this twin's model and tuning")
         self.model = self.bank.model
-        self._bank = self.bank
         self._inputs = GnssInputEstimator(self.config.inputs)
         self._origin = self.config.origin
         self._slot: int | None = None
@@ -169,7 +168,7 @@ class Twin:
         propulsion command (port, stbd rpm) in force from this fix on."""
         pending = self.prepare(t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands)
         if pending.needs_step:
-            result = self._bank.step([self._slot], pending.y[None, :], pending.u[None, :], np.array([pending.dt_s]))
+            result = self.bank.step([self._slot], pending.y[None, :], pending.u[None, :], np.array([pending.dt_s]))
             return self.finish(pending, result.excited[0], bool(result.frozen[0]), bool(result.reset[0]))
         return self.finish(pending)
 
@@ -196,9 +195,9 @@ class Twin:
         y = np.array([float(north), float(east), sog_mps, derived.course_rad])
         started = self._slot is None or derived.restarted
         if self._slot is None:
-            self._slot = self._bank.add(y, theta0=self.theta0, hull=self._hull_row())
+            self._slot = self.bank.add(y, theta0=self.theta0, hull=self._hull_row())
         elif derived.restarted:
-            self._bank.restart_state(self._slot, y)
+            self.bank.restart_state(self._slot, y)
         if started:
             self._fixes_since_start, self._t_start = 1, t_s
         else:
@@ -214,14 +213,14 @@ class Twin:
     def release(self) -> None:
         """Give the vessel's slot back to a shared bank (the vessel moved to another worker)."""
         if self._slot is not None:
-            self._bank.remove(self._slot)
+            self.bank.remove(self._slot)
             self._slot = None
 
     def finish(self, pending: "PendingFix", excited=None, frozen: bool = False, reset: bool = False) -> Estimate:
         """The estimate after the bank has stepped this fix (or without a step, on a start)."""
         status: Status = "warming_up"
         if excited is None:
-            excited = np.zeros(self._bank.p, dtype=bool)
+            excited = np.zeros(self.bank.p, dtype=bool)
         elif reset:
             self.resets += 1
             self._fixes_since_start, self._t_start = 1, pending.t_s
@@ -313,13 +312,13 @@ class Twin:
         model both sides rest on both directions, so the weaker one."""
         if self._slot is None:
             return {side: 0.0 for side in SIDES}
-        level = self._bank.excitation[self._slot]
+        level = self.bank.excitation[self._slot]
         per_side = level if isinstance(self.model, OtterModel) else np.full(2, level.min())
         return dict(zip(SIDES, per_side.tolist()))
 
     def _side_losses(self, u: np.ndarray):
         """(loss, loss_std, side_excited) per propeller, each a pair (port, stbd)."""
-        bank, slot = self._bank, self._slot
+        bank, slot = self.bank, self._slot
         theta, std = bank.theta[slot], bank.theta_std(slot)[0]
         enough = bank.excitation[slot] >= self.config.tuning.excitation_min
         if isinstance(self.model, OtterModel):
@@ -335,7 +334,7 @@ class Twin:
         return np.array([port, stbd]), loss_std, np.array([port_seen, stbd_seen]) & enough.all()
 
     def _estimate(self, t_s, status, excited, u, low_speed) -> Estimate:
-        bank, slot, m = self._bank, self._slot, self.model
+        bank, slot, m = self.bank, self._slot, self.model
         names = m.theta_names
         loss, loss_std, side_excited = self._side_losses(u)
         return Estimate(
