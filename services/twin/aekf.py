@@ -1,8 +1,8 @@
 """Adaptive extended Kalman filter for loss-of-effectiveness faults (paper eqs 14-26, Zhang 2018).
 
-One ``AekfBank`` steps many vessels at once as stacked arrays: x (V, n), P (V, n, n),
-theta (V, p), S (V, p, p), Upsilon (V, n, p). A step takes the vessels that have a new
-measurement, each with its own dt and input. The process model is
+One ``AekfBank`` steps many vessels at once: x (V, n), P (V, n, n), theta (V, p), S (V, p, p),
+Upsilon (V, n, p). A step takes the vessels that have a new measurement, each with its own dt
+and input. The process model is
     x+ = f(x) + B (I - diag theta) u = f(x) + B u + Phi theta,   Phi = -B diag(u),
 and the recursion, in the paper's symbols (DESIGN 3.4):
     F   = df/dx at xhat
@@ -17,11 +17,12 @@ The bank carries the information matrix J = S^-1 instead of S: by the matrix inv
 the last line is J = lambda J + Om' Sig^-1 Om and G = S Om' Sig^-1, which needs one p x p
 inverse a step and no m x m one beyond Sig's.
 
-Guards the paper lacks: inverses are solves; P and J are symmetrised; course innovations are
-wrapped into (-pi, pi]; forgetting (the lambda) acts only on the theta directions this step
-excites, and theta and S are frozen when no direction is excited (without this S grows as
-lambda^-k through a pause and the next input step throws theta wild); a step that would put a
-NaN or inf into the state resets that vessel instead of raising.
+Guards the paper lacks: inverses are Cholesky solves; P and J are computed from their upper
+triangles (symmetric by construction); course innovations are wrapped into (-pi, pi];
+forgetting (the lambda) acts only on the theta directions this step excites, and theta and S
+are frozen when no direction is excited (without this S grows as lambda^-k through a pause and
+the next input step throws theta wild); a step that would put a NaN or inf into the state (or
+an innovation covariance that is not positive definite) resets that vessel instead of raising.
 """
 
 from dataclasses import dataclass
@@ -31,6 +32,7 @@ import numpy as np
 
 from services.twin.inputs import wrap_pi
 from services.twin.models import Model
+from services.twin.straightline import Program, add, backward_solve, cholesky, forward_solve, matmul, matvec, sub, symmetric, transpose
 
 Ordering = Literal["predictive", "paper"]
 
@@ -81,19 +83,88 @@ class StepResult:
     innovation: np.ndarray  # (k, m): y - C xbar (predictive) or y - C xhat (paper), wrapped
 
 
-def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched a^-1 b; a vessel whose matrix is singular gets NaN (and is reset) instead of
-    failing the whole batch."""
-    try:
-        return np.linalg.solve(a, b)
-    except np.linalg.LinAlgError:
-        out = np.full(b.shape, np.nan)
-        for i in range(len(out)):
-            try:
-                out[i] = np.linalg.solve(a[i], b[i])
-            except np.linalg.LinAlgError:
-                pass
-        return out
+SYMMETRIC = ("P", "J", "Q", "R")  # stored whole, traced from the upper triangle
+
+
+def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, u: list, dt, xp) -> dict:
+    """One AEKF step of one vessel, entry by entry (DESIGN 3.4). Runs on symbols once per model
+    and tuning (``AekfBank`` compiles it, services.twin.straightline), so every structural zero
+    of F, B and C costs nothing. Matrices are lists of rows.
+
+    Sig^-1 is never formed: with the Cholesky factor Sig = L L' and the whitened
+    W = L^-1 C Pm, Z = L^-1 Om, z = L^-1 ytil, the gain K = Pm C' Sig^-1 = W' L^-1 (eq 19)
+    enters only as K C Pm = W'W, K Om = W'Z, K ytil = W'z and Om' Sig^-1 Om = Z'Z.
+    """
+    n, m, p = len(model.state_names), model.n_measured, len(model.theta_names)
+    x, P, theta, J, Ups, Q, R = (state[k] for k in ("x", "P", "theta", "J", "Ups", "Q", "R"))
+    fx, F, B = model.entries(x, dt, state["hull"], xp)
+    Phi = [[-B[i][j] * u[j] for j in range(p)] for i in range(n)]  # Phi = -B diag(u)
+    FP = matmul(F, P)
+    Pm = symmetric(n, lambda i, j: sum(a * b for a, b in zip(FP[i], F[j])) + Q[i][j])  # eq 17: F P F' + Q
+    CPm = Pm[:m]  # C = [I_m 0]: the measured states come first
+    Sig = symmetric(m, lambda i, j: Pm[i][j] + R[i][j])  # eq 18: C Pm C' + R
+    FUPhi = add(matmul(F, Ups), Phi)
+    Om = FUPhi[:m]  # eq 22: Om = C (F Ups_old + Phi)
+    L = cholesky(Sig, xp)
+    W, Z = forward_solve(L, CPm), forward_solve(L, Om)
+    Wt = transpose(W)
+    P_new = symmetric(n, lambda i, j: Pm[i][j] - sum(a * b for a, b in zip(Wt[i], Wt[j])))  # eq 20: (I - K C) Pm
+    Ups_new = sub(FUPhi, matmul(Wt, Z))  # eq 21: (I - K C)(F Ups_old + Phi)
+
+    # The information about theta this step carries, Om' Sig^-1 Om; its diagonal over
+    # (1 - lambda) is the excitation of each direction (the S^-1 it would hold if kept up).
+    Zt = transpose(Z)
+    info = symmetric(p, lambda i, j: sum(a * b for a, b in zip(Zt[i], Zt[j])))
+    level = [info[j][j] / (1.0 - cfg.lam) for j in range(p)]
+    excited = [lv >= cfg.excitation_min if cfg.guard else True for lv in level]
+    frozen = xp.lnot(_any(excited, xp))
+    # Eqs 23-25 in information form: J = D J D + Om' Sig^-1 Om, S = J^-1, G = S Om' Sig^-1,
+    # with D = diag(lambda^1/2) on the directions this step excites and 1 elsewhere. When every
+    # direction is excited this is exactly the paper's Lam, G and S; D = 1 keeps an unexcited
+    # direction from winding up as lambda^-k. Frozen (nothing excited): G = 0, J held.
+    d = [xp.where(e, cfg.lam**0.5, 1.0) for e in excited]
+    J_new = symmetric(p, lambda i, j: d[i] * J[i][j] * d[j] + info[i][j])
+
+    x_pred = [f + bu for f, bu in zip(fx, matvec(B, u))]  # f(xhat) + B u
+    if cfg.ordering == "predictive":
+        xbar = [xp_i + pt for xp_i, pt in zip(x_pred, matvec(Phi, theta))]
+        ytil = _innovation(model, y, xbar, xp)
+    else:
+        ytil = _innovation(model, y, x, xp)
+    z = [row[0] for row in forward_solve(L, [[e] for e in ytil])]
+    # G ytil = S Om' Sig^-1 ytil = J^-1 Z'z, solved with J's own Cholesky factor
+    L_J = cholesky(J_new, xp)
+    dtheta = [xp.where(frozen, 0.0, g) for g in backward_solve(L_J, [r[0] for r in forward_solve(L_J, [[e] for e in matvec(Zt, z)])])]
+    J_new = symmetric(p, lambda i, j: xp.where(frozen, J[i][j], J_new[i][j]))
+    theta_new = [t + dt_ for t, dt_ in zip(theta, dtheta)]  # eq 26
+    K_ytil = matvec(Wt, z)
+    Ups_dtheta = matvec(Ups_new, dtheta)
+    if cfg.ordering == "predictive":
+        x_new = [a + b + c for a, b, c in zip(xbar, K_ytil, Ups_dtheta)]
+    else:
+        x_new = [a + b + c + e for a, b, c, e in zip(x_pred, matvec(Phi, theta_new), K_ytil, Ups_dtheta)]
+    x_new = [wrap_pi(v, xp) if angle else v for v, angle in zip(x_new, model.angle_states)]
+
+    if cfg.adapt < 1.0:  # the authors' online noise adaptation, after K and Sig are formed
+        a = cfg.adapt
+        Q = symmetric(n, lambda i, j: a * Q[i][j] + (1.0 - a) * K_ytil[i] * K_ytil[j])
+        R = symmetric(m, lambda i, j: a * R[i][j] + (1.0 - a) * (ytil[i] * ytil[j] + Pm[i][j]))
+    excitation = [cfg.lam * e + (1.0 - cfg.lam) * lv for e, lv in zip(state["excitation"], level)]
+    finite = xp.isfinite(sum(x_new) + sum(theta_new))
+    new = {"x": x_new, "P": P_new, "theta": theta_new, "J": J_new, "Ups": Ups_new, "Q": Q, "R": R, "excitation": excitation}
+    return {"state": new, "innovation": ytil, "excited": excited, "frozen": frozen, "finite": finite}
+
+
+def _any(flags: list, xp):
+    out = flags[0]
+    for flag in flags[1:]:
+        out = xp.lor(out, flag)
+    return out
+
+
+def _innovation(model: Model, y: list, predicted: list, xp) -> list:
+    """y - C xhat, angles wrapped into (-pi, pi] before they touch K or G."""
+    return [wrap_pi(a - b, xp) if angle else a - b for a, b, angle in zip(y, predicted, model.angle_states)]
 
 
 _FLIP_SIGNS = np.array([[1.0, -1.0], [-1.0, 1.0]])
@@ -107,18 +178,16 @@ def _inv_sym(a: np.ndarray) -> np.ndarray:
     return a[:, ::-1, ::-1] * _FLIP_SIGNS / det[:, None, None]  # adj(a) / det(a), a symmetric
 
 
-def _sym(a: np.ndarray) -> np.ndarray:
-    return 0.5 * (a + a.transpose(0, 2, 1))
-
-
 class AekfBank:
     """The AEKF of many vessels. Vessels live in slots; ``add``/``remove``/``reset`` touch one
     slot only, so a vessel can join, leave or restart without disturbing the others.
 
-    Each slot is one row of a buffer holding all of that vessel's filter arrays and its hull
-    (model parameters), so a step gathers and scatters its vessels once; ``x``, ``P``,
-    ``theta``, ``J``, ``Ups``, ``Q``, ``R``, ``excitation`` and ``hull`` are views into it,
-    shaped (capacity, ...).
+    All of a vessel's filter arrays and its hull (model parameters) are one column of a buffer
+    (entries x capacity), so each entry of every vessel is one contiguous row: the compiled
+    recursion runs a line per entry over all stepped vessels (``Program.vector``), or over one
+    vessel's floats (``Program.scalar``) when a single vessel steps. ``x``, ``P``, ``theta``,
+    ``J``, ``Ups``, ``Q``, ``R``, ``excitation`` and ``hull`` are views into the buffer, shaped
+    (capacity, ...).
     """
 
     def __init__(self, model: Model, config: AekfConfig = AekfConfig(), capacity: int = 8) -> None:
@@ -136,17 +205,57 @@ class AekfBank:
         self._fields = [(name, slice(a, b), shape) for (name, shape), a, b in zip(layout.items(), starts, starts[1:])]
         self._p0, self._q0 = _diag(config.p0, n), _diag(config.q0, n)
         self._r0, self._j0 = _diag(config.r0, m), np.linalg.inv(_diag(config.s0, p))
-        self._angle_outputs = np.flatnonzero(model.angle_states[:m])
-        self._angle_states = np.flatnonzero(model.angle_states)
-        self._buf = np.zeros((max(1, capacity), int(starts[-1])))
-        self.active = np.zeros(len(self._buf), dtype=bool)
-        self._bind(self._buf, self)
+        self._buf = np.zeros((int(starts[-1]), max(1, capacity)))
+        self.active = np.zeros(self._buf.shape[1], dtype=bool)
+        self._bind()
+        self._compile()
 
-    def _bind(self, block: np.ndarray, target) -> None:
-        """Set ``target.<name>`` to views of ``block`` (rows = vessels) for every array."""
-        rows = len(block)
-        for name, columns, shape in self._fields:
-            setattr(target, name, block[:, columns].reshape((rows, *shape)))
+    def _bind(self) -> None:
+        """Set ``self.<name>`` to views of the buffer, (capacity, *shape), for every array."""
+        for name, rows, shape in self._fields:
+            setattr(self, name, self._buf[rows].T.reshape((self._buf.shape[1], *shape)))
+
+    _compiled: dict = {}  # (model type, config) -> (program, input rows, output rows)
+
+    def _compile(self) -> None:
+        """Trace the recursion for this model and tuning into a straight-line program (once
+        per model and tuning: every Twin has a bank)."""
+        key = (type(self.model), self.config)
+        if key not in AekfBank._compiled:
+            AekfBank._compiled[key] = self._trace()
+        self.program, self._in_rows, self._out_rows = AekfBank._compiled[key]
+
+    def _trace(self) -> tuple:
+        reads = []  # (name, index) of each program input, in order
+        for name, rows, shape in self._fields:
+            if name in SYMMETRIC:
+                reads += [(name, (i, j)) for i in range(shape[0]) for j in range(i, shape[0])]
+            else:
+                reads += [(name, index) for index in np.ndindex(shape)]
+        row_of = {(name, index): rows.start + int(np.ravel_multi_index(index, shape)) for name, rows, shape in self._fields for index in np.ndindex(shape)}
+        in_rows = np.array([row_of[r] for r in reads], dtype=np.intp)
+        k_state, (m, p) = len(reads), (self.m, self.p)
+        written: list[tuple[str, tuple]] = []
+
+        def step(inputs, xp):
+            state = {name: np.zeros(shape).tolist() for name, _, shape in self._fields}
+            for (name, index), value in zip(reads, inputs):
+                _place(state[name], index, value)
+                if name in SYMMETRIC:
+                    _place(state[name], index[::-1], value)
+            y, u, dt = inputs[k_state : k_state + m], inputs[k_state + m : k_state + m + p], inputs[-1]
+            out = recursion(self.model, self.config, state, y, u, dt, xp)
+            values = []
+            for name, rows, shape in self._fields:
+                new = out["state"].get(name)
+                if new is None or all(a is b for a, b in zip(_flat(new), _flat(state[name]))):
+                    continue  # the hull, and Q and R without adaptation, are never written
+                written.extend((name, index) for index in np.ndindex(shape))
+                values += _flat(new)
+            return values + out["innovation"] + out["excited"] + [out["frozen"], out["finite"]]
+
+        program = Program(step, k_state + m + p + 1, name=f"aekf_{self.model.name}")
+        return program, in_rows, np.array([row_of[w] for w in written], dtype=np.intp)
 
     # --- slots -------------------------------------------------------------------------
     def add(self, y0: np.ndarray, theta0: np.ndarray | None = None, hull: np.ndarray | None = None) -> int:
@@ -154,9 +263,9 @@ class AekfBank:
         own model parameters (``hull``, the model's defaults when None)."""
         free = np.flatnonzero(~self.active)
         if len(free) == 0:
-            self._buf = np.concatenate([self._buf, np.zeros_like(self._buf)])
+            self._buf = np.concatenate([self._buf, np.zeros_like(self._buf)], axis=1)
             self.active = np.concatenate([self.active, np.zeros_like(self.active)])
-            self._bind(self._buf, self)
+            self._bind()
             free = np.flatnonzero(~self.active)
         slot = int(free[0])
         self.active[slot] = True
@@ -171,7 +280,7 @@ class AekfBank:
         """Restart one vessel from a measurement; ``theta0`` warm-starts the fault estimate.
         The vessel keeps its hull."""
         hull = self.hull[slot].copy()
-        self._buf[slot] = 0.0
+        self._buf[:, slot] = 0.0
         self.hull[slot] = hull
         self.restart_state(slot, y0)
         self.theta[slot] = 0.0 if theta0 is None else theta0
@@ -200,85 +309,73 @@ class AekfBank:
     def step(self, slots, y: np.ndarray, u: np.ndarray, dt_s: np.ndarray) -> StepResult:
         """One AEKF step for the vessels in ``slots`` with measurements y (k, m), inputs u (k, p)
         and time since their last step dt (k,)."""
-        cfg, n, m, p = self.config, self.n, self.m, self.p
-        slots = np.asarray(slots, dtype=np.intp)
+        slots = np.asarray(slots, dtype=np.intp).reshape(-1)
         k = len(slots)
-        y = np.asarray(y, dtype=float).reshape(k, m)
-        u = np.asarray(u, dtype=float).reshape(k, p, 1)
+        y = np.asarray(y, dtype=float).reshape(k, self.m)
+        u = np.asarray(u, dtype=float).reshape(k, self.p)
         dt = np.asarray(dt_s, dtype=float).reshape(k)
-        v = _Rows()
-        self._bind(self._buf[slots], v)
+        if k == 1:
+            return self._step_one(int(slots[0]), y[0], u[0], float(dt[0]))
+        return self._step_many(slots, y, u, dt)
 
-        fx, F, B = self.model.transition(v.x, dt, v.hull)
-        Phi = -B * u.reshape(k, 1, p)  # -B diag(u)
-        Pm = F @ v.P @ F.transpose(0, 2, 1) + v.Q  # eq 17
-        CPm = Pm[:, :m, :]  # C = [I_m 0]: the measured states come first
-        Sig = CPm[:, :, :m] + v.R  # eq 18: C Pm C' + R
-        FUPhi = F @ v.Ups + Phi
-        Om = FUPhi[:, :m, :]  # eq 22: Om = C (F Ups_old + Phi)
-        # One solve gives Sig^-1 C Pm = K' (eq 19, Sig symmetric) and Sig^-1 Om.
-        sol = _solve(Sig, np.concatenate((CPm, Om), axis=2))
-        K = sol[:, :, :n].transpose(0, 2, 1)
-        SigInvOm = sol[:, :, n:]
-        P_new = _sym(Pm - K @ CPm)  # eq 20: (I - K C) Pm
-        Ups = FUPhi - K @ Om  # eq 21: (I - K C)(F Ups_old + Phi)
-
-        # The information about theta this step carries, Om' Sig^-1 Om; its diagonal over
-        # (1 - lambda) is the excitation of each direction (the S^-1 it would hold if kept up).
-        info = Om.transpose(0, 2, 1) @ SigInvOm
-        level = np.diagonal(info, axis1=1, axis2=2) / (1.0 - cfg.lam)
-        excited = level >= cfg.excitation_min if cfg.guard else np.ones(level.shape, dtype=bool)
-        frozen = ~excited.any(axis=1)
-
-        # Eqs 23-25 in information form: J = D J D + Om' Sig^-1 Om, S = J^-1, G = S Om' Sig^-1,
-        # with D = diag(lambda^1/2) on the directions this step excites and 1 elsewhere. When
-        # every direction is excited this is exactly the paper's Lam, G and S; D = 1 keeps an
-        # unexcited direction from winding up as lambda^-k.
-        d = np.where(excited, np.sqrt(cfg.lam), 1.0)
-        J_new = _sym(d[:, :, None] * v.J * d[:, None, :] + info)
-        G = _inv_sym(J_new) @ SigInvOm.transpose(0, 2, 1)
-        if frozen.any():
-            G[frozen] = 0.0
-            J_new[frozen] = v.J[frozen]
-
-        x_pred = fx + (B @ u)[:, :, 0]  # f(xhat) + B u
-        theta = v.theta
-        if cfg.ordering == "predictive":
-            xbar = x_pred + (Phi @ theta[:, :, None])[:, :, 0]
-            ytil = self._innovation(y, xbar[:, :m])
-            dtheta = G @ ytil[:, :, None]
-            theta_new = theta + dtheta[:, :, 0]  # eq 26
-            x_new = xbar + (K @ ytil[:, :, None] + Ups @ dtheta)[:, :, 0]
+    def _step_one(self, slot: int, y: np.ndarray, u: np.ndarray, dt: float) -> StepResult:
+        """One vessel on Python floats: a few hundred float operations, no numpy calls."""
+        args = self._buf[self._in_rows, slot].tolist() + y.tolist() + u.tolist() + [dt]
+        written = len(self._out_rows)
+        try:
+            out = self.program.scalar(*args)
+            finite = out[-1]
+        except (ArithmeticError, ValueError):  # floats raise where arrays give inf / NaN
+            out, finite = None, False
+        if finite:
+            self._buf[self._out_rows, slot] = out[:written]
+            innovation, excited, frozen = out[written : written + self.m], out[written + self.m : -2], out[-2]
         else:
-            ytil = self._innovation(y, v.x[:, :m])
-            dtheta = G @ ytil[:, :, None]
-            theta_new = theta + dtheta[:, :, 0]
-            x_new = x_pred + (Phi @ theta_new[:, :, None] + K @ ytil[:, :, None] + Ups @ dtheta)[:, :, 0]
-        x_new[:, self._angle_states] = wrap_pi(x_new[:, self._angle_states])
+            self.reset(slot, y)
+            innovation, excited, frozen = [np.nan] * self.m, [False] * self.p, True
+        return StepResult(
+            excited=np.array([excited], dtype=bool),
+            frozen=np.array([frozen]),
+            reset=np.array([not finite]),
+            innovation=np.array([innovation], dtype=float),
+        )
 
-        Q, R = v.Q, v.R
-        if cfg.adapt < 1.0:  # the authors' online noise adaptation, after K and Sig are formed
-            a = cfg.adapt
-            Kytil = K @ ytil[:, :, None]
-            Q = a * Q + (1.0 - a) * (Kytil @ Kytil.transpose(0, 2, 1))
-            R = a * R + (1.0 - a) * (ytil[:, :, None] * ytil[:, None, :] + CPm[:, :, :m])
-        excitation = cfg.lam * v.excitation + (1.0 - cfg.lam) * level
-
-        parts = (x_new, P_new, theta_new, J_new, Ups, Q, R, excitation, v.hull)
-        self._buf[slots] = np.concatenate([a.reshape(k, -1) for a in parts], axis=1)
-        # A NaN or inf anywhere in the step reaches x or theta (K, Ups and G multiply into them,
-        # and NaN * 0 is NaN), so checking those two covers every array.
-        finite = np.isfinite(x_new.sum(axis=1) + theta_new.sum(axis=1))
+    def _step_many(self, slots: np.ndarray, y: np.ndarray, u: np.ndarray, dt: np.ndarray) -> StepResult:
+        """All stepped vessels at once, a (k,) array per entry. Consecutive slots (a fleet
+        stepping together) are read and written in place; others are gathered and scattered."""
+        k = len(slots)
+        consecutive = bool(np.all(np.diff(slots) == 1))
+        block = self._buf[:, slots[0] : slots[0] + k] if consecutive else self._buf[:, slots]
+        args = [block[r] for r in self._in_rows] + list(np.ascontiguousarray(y.T)) + list(np.ascontiguousarray(u.T)) + [dt]
+        with np.errstate(all="ignore"):  # a non-finite vessel is reset below
+            out = self.program.vector(*args)
+        written = len(self._out_rows)
+        for row, value in zip(self._out_rows, out[:written]):
+            block[row] = value
+        if not consecutive:
+            self._buf[:, slots] = block
+        finite = np.broadcast_to(out[-1], (k,))
         if not finite.all():
             for i in np.flatnonzero(~finite):
                 self.reset(int(slots[i]), y[i])
-        return StepResult(excited=excited, frozen=frozen, reset=~finite, innovation=ytil)
 
-    def _innovation(self, y: np.ndarray, y_hat: np.ndarray) -> np.ndarray:
-        ytil = y - y_hat
-        ytil[:, self._angle_outputs] = wrap_pi(ytil[:, self._angle_outputs])
-        return ytil
+        def columns(values):
+            return np.stack([np.broadcast_to(v, (k,)) for v in values], axis=1)
+
+        return StepResult(
+            excited=columns(out[written + self.m : -2]).astype(bool),
+            frozen=np.broadcast_to(out[-2], (k,)).astype(bool),
+            reset=~finite,
+            innovation=columns(out[written : written + self.m]),
+        )
 
 
-class _Rows:
-    """Holder for the per-step views of the gathered rows (names as on the bank)."""
+def _place(nested: list, index: tuple, value) -> None:
+    """nested[i][j]... = value."""
+    for i in index[:-1]:
+        nested = nested[i]
+    nested[index[-1]] = value
+
+
+def _flat(nested: list) -> list:
+    return [v for item in nested for v in (_flat(item) if isinstance(item, list) else [item])]

@@ -12,12 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.twin.straightline import VECTOR
 
-def wrap_pi(angle_rad):
-    """Wrap into (-pi, pi]."""
-    wrapped = np.pi - np.mod(np.pi - angle_rad, 2.0 * np.pi)
-    # np.mod of a tiny negative number rounds up to exactly 2 pi, which would give -pi
-    return np.where(wrapped <= -np.pi, np.pi, wrapped)
+
+def wrap_pi(angle_rad, xp=VECTOR):
+    """Wrap into (-pi, pi]; ``xp`` as in services.twin.straightline (the AEKF traces this)."""
+    wrapped = np.pi - (np.pi - angle_rad) % (2.0 * np.pi)
+    # the modulo of a tiny negative number rounds up to exactly 2 pi, which would give -pi
+    return xp.where(wrapped <= -np.pi, np.pi, wrapped)
 
 
 def unwrap_next_rad(previous_rad, angle_rad):

@@ -1,12 +1,15 @@
-"""Process models for the AEKF (DESIGN 3.3), batched over V vessels.
+"""Process models for the AEKF (DESIGN 3.3), written entry by entry.
 
-A model is a small object whose ``transition(x, dt, hull)`` gives, at once (they share their
-sines and cosines): f(x), its Jacobian F = df/dx and the input matrix B of
-x+ = f(x) + B (I - diag theta) u. ``hull`` holds each vessel's model parameters (columns named
-by ``param_names``; none for the kinematic model), so one bank serves hulls that differ.
-The measured states come first, so C = [I_m 0] and the filter slices instead of multiplying by
-C. The filter never knows which model it runs.
-Arrays: x (V, n), u (V, p), dt (V,), hull (V, q); transition returns (V, n), (V, n, n), (V, n, p).
+A model's ``entries(x, dt, hull, xp)`` gives, at once (they share their sines and cosines):
+f(x), its Jacobian F = df/dx and the input matrix B of x+ = f(x) + B (I - diag theta) u, as
+lists (rows) of entries, where a structural zero or one is the plain number 0.0 or 1.0. The
+entries are symbols when the AEKF traces its step (services.twin.straightline folds those zeros
+and ones away), (V,) arrays for a fleet, or floats for one vessel: ``xp`` carries the functions.
+``hull`` holds each vessel's model parameters (named by ``param_names``; none for the kinematic
+model), so one bank serves hulls that differ. The measured states come first, so C = [I_m 0]
+and the filter slices instead of multiplying by C. The filter never knows which model it runs.
+``transition(x, dt, hull)`` stacks the entries into arrays x (V, n) -> (V, n), (V, n, n),
+(V, n, p) for readers, tests and the plant.
 """
 
 from typing import Protocol
@@ -14,6 +17,7 @@ from typing import Protocol
 import numpy as np
 
 from services.twin.otter_params import OtterParams
+from services.twin.straightline import VECTOR
 
 
 class Model(Protocol):
@@ -26,7 +30,28 @@ class Model(Protocol):
     param_names: tuple[str, ...]
     default_params: np.ndarray  # (q,)
 
+    def entries(self, x: list, dt_s, hull: list, xp) -> tuple[list, list, list]: ...
+
     def transition(self, x: np.ndarray, dt_s: np.ndarray, hull: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+def _stacked(entries: list, vessels: int) -> np.ndarray:
+    """A list (or a list of rows) of entries, arrays or numbers, as one array, vessels first."""
+    rows = entries if isinstance(entries[0], list) else [entries]
+    out = np.empty((vessels, len(rows), len(rows[0])))
+    for i, row in enumerate(rows):
+        for j, entry in enumerate(row):
+            out[:, i, j] = entry
+    return out if rows is entries else out[:, 0]
+
+
+class _Stacked:
+    """``transition`` from ``entries``, shared by the models."""
+
+    def transition(self, x, dt_s, hull):
+        vessels = len(x)
+        fx, F, B = self.entries(list(x.T), np.asarray(dt_s, dtype=float), list(hull.T), VECTOR)
+        return _stacked(fx, vessels), _stacked(F, vessels), _stacked(B, vessels)
 
 
 def measurement_matrix(model: Model) -> np.ndarray:
@@ -37,11 +62,12 @@ def measurement_matrix(model: Model) -> np.ndarray:
 def plant_step(model: Model, x, u, theta, dt_s, hull=None) -> np.ndarray:
     """x+ = f(x) + B (I - diag theta) u, the model used as a plant (stacked over V)."""
     hull = np.broadcast_to(model.default_params, (len(x), len(model.param_names))) if hull is None else hull
-    fx, _, B = model.transition(x, dt_s, hull)
-    return fx + (B @ ((1.0 - theta) * u)[:, :, None])[:, :, 0]
+    fx, _, B = model.entries(list(x.T), np.asarray(dt_s, dtype=float), list(hull.T), VECTOR)
+    effective = list(((1.0 - theta) * u).T)
+    return _stacked([f + sum(b * e for b, e in zip(row, effective)) for f, row in zip(fx, B)], len(x))
 
 
-class KinematicModel:
+class KinematicModel(_Stacked):
     """Paper eqs 9-13: x = (N, E, U, psi), u = (a, r), theta = (theta_a, theta_r).
 
     f(x) = x + dt (U cos psi, U sin psi, 0, 0);  B = dt [[0,0],[0,0],[1,0],[0,1]];  C = I4.
@@ -57,22 +83,21 @@ class KinematicModel:
     param_names = ()
     default_params = np.zeros(0)
 
-    _B_UNIT = np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
-    _EYE_FLAT = np.eye(4).ravel()
-    _F_ENTRIES = np.array([2, 3, 6, 7])  # (0, 2), (0, 3), (1, 2), (1, 3) of the flattened 4 x 4
+    def entries(self, x, dt_s, hull, xp):
+        north, east, speed, course = x
+        dt_cos, dt_sin = dt_s * xp.cos(course), dt_s * xp.sin(course)
+        fx = [north + speed * dt_cos, east + speed * dt_sin, speed, course]
+        F = [
+            [1.0, 0.0, dt_cos, -speed * dt_sin],
+            [0.0, 1.0, dt_sin, speed * dt_cos],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+        B = [[0.0, 0.0], [0.0, 0.0], [dt_s, 0.0], [0.0, dt_s]]
+        return fx, F, B
 
-    def transition(self, x, dt_s, hull):
-        speed, course = x[:, 2], x[:, 3]
-        dt_cos, dt_sin = dt_s * np.cos(course), dt_s * np.sin(course)
-        fx = x.copy()
-        fx[:, 0] += speed * dt_cos
-        fx[:, 1] += speed * dt_sin
-        F = np.tile(self._EYE_FLAT, (len(x), 1))
-        F[:, self._F_ENTRIES] = np.stack((dt_cos, -speed * dt_sin, dt_sin, speed * dt_cos), axis=1)
-        return fx, F.reshape(-1, 4, 4), dt_s[:, None, None] * self._B_UNIT
 
-
-class OtterModel:
+class OtterModel(_Stacked):
     """Command-aware (DESIGN 3.3): x = (N, E, U, psi, r), u = (T_port, T_stbd) from the commanded
     shaft speeds, theta = (port loss, stbd loss). In continuous time
 
@@ -110,38 +135,30 @@ class OtterModel:
         """The hull columns for an OtterParams."""
         return np.array([getattr(params, name) for name in self.param_names])
 
-    def transition(self, x, dt_s, hull):
-        m11, m33, d_u, d_r, d_rr, lever, bias = hull.T
-        speed, course, rate = x[:, 2], x[:, 3], x[:, 4]
-        dt_cos, dt_sin = dt_s * np.cos(course), dt_s * np.sin(course)
-        e_u = np.exp(-d_u * dt_s / m11)
-        g_u = -np.expm1(-d_u * dt_s / m11) / d_u  # (1 - E_u) / d_u
+    def entries(self, x, dt_s, hull, xp):
+        north, east, speed, course, rate = x
+        m11, m33, d_u, d_r, d_rr, lever, bias = hull
+        dt_cos, dt_sin = dt_s * xp.cos(course), dt_s * xp.sin(course)
+        e_u = xp.exp(-d_u * dt_s / m11)
+        g_u = -xp.expm1(-d_u * dt_s / m11) / d_u  # (1 - E_u) / d_u
         a_r = d_r * dt_s / m33
-        e_r = np.exp(-a_r)
-        small = np.abs(a_r) < 1e-9
-        h_r = np.where(small, dt_s / m33, -np.expm1(-a_r) / np.where(small, 1.0, d_r))
-        denom = 1.0 + d_rr * np.abs(rate) * h_r
+        e_r = xp.exp(-a_r)
+        small = abs(a_r) < 1e-9
+        h_r = xp.where(small, dt_s / m33, -xp.expm1(-a_r) / xp.where(small, 1.0, d_r))
+        denom = 1.0 + d_rr * abs(rate) * h_r
         damped = e_r * rate / denom  # g(r)
-        slope = e_r / denom**2  # g'(r)
-        fx = x.copy()
-        fx[:, 0] += speed * dt_cos
-        fx[:, 1] += speed * dt_sin
-        fx[:, 2] = e_u * speed + g_u * bias
-        fx[:, 3] += 0.5 * dt_s * (rate + damped)
-        fx[:, 4] = damped
-        F = np.tile(np.eye(5).ravel(), (len(x), 1))
-        F[:, self._F_ENTRIES] = np.stack(
-            (dt_cos, -speed * dt_sin, dt_sin, speed * dt_cos, e_u, 0.5 * dt_s * (1.0 + slope), slope), axis=1
-        )
-        B = np.zeros((len(x), 5, 2))
-        B[:, 2, :] = g_u[:, None]
+        slope = e_r / (denom * denom)  # g'(r)
         yaw = 0.5 * (1.0 + slope) * dt_s * lever / m33  # the impulse, half before and half after the damping
-        B[:, 4, 0], B[:, 4, 1] = yaw, -yaw
-        B[:, 3, :] = 0.5 * dt_s[:, None] * B[:, 4, :]
-        return fx, F.reshape(-1, 5, 5), B
-
-    # (0,2) (0,3) (1,2) (1,3) (2,2) (3,4) (4,4) of the flattened 5 x 5
-    _F_ENTRIES = np.array([2, 3, 7, 8, 12, 19, 24])
+        fx = [north + speed * dt_cos, east + speed * dt_sin, e_u * speed + g_u * bias, course + 0.5 * dt_s * (rate + damped), damped]
+        F = [
+            [1.0, 0.0, dt_cos, -speed * dt_sin, 0.0],
+            [0.0, 1.0, dt_sin, speed * dt_cos, 0.0],
+            [0.0, 0.0, e_u, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0, 0.5 * dt_s * (1.0 + slope)],
+            [0.0, 0.0, 0.0, 0.0, slope],
+        ]
+        B = [[0.0, 0.0], [0.0, 0.0], [g_u, g_u], [0.5 * dt_s * yaw, -0.5 * dt_s * yaw], [yaw, -yaw]]
+        return fx, F, B
 
 
 MODELS = {"kinematic": KinematicModel, "otter": OtterModel}
