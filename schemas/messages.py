@@ -69,6 +69,7 @@ class FaultEstimate(msgspec.Struct, frozen=True, kw_only=True):
     hull: HullSource = "book"
     worker: str = ""
     fixes: int = 0  # fixes this twin has taken since it started
+    seq: int | None = None  # the newest fix this estimate includes (its GnssFix.seq), when it had one
 
 
 class LinkHealth(msgspec.Struct, frozen=True, kw_only=True):
@@ -98,6 +99,20 @@ class VesselHealth(msgspec.Struct, frozen=True, kw_only=True):
     resets: int
     rejected: dict[str, int]  # counted by reason
     worker: str = ""
+
+
+class WorkerStats(msgspec.Struct, frozen=True, kw_only=True):
+    """The reply of the queryable propwatch/workers/<id>: what an estimator worker has done."""
+
+    wall_time_s: float
+    worker: str
+    workers: list[str]  # the live membership this worker shares the fleet by
+    vessels: int  # vessels it owns now
+    fixes_processed: int  # stepped through a twin, since the worker started
+    fixes_refused: int  # refused fixes and commands of the vessels it owns, as their health counts them
+    lost_by_seq: int  # gaps in seq of the vessels it owns
+    cpu_s: float  # process CPU time
+    rss_mb: float  # resident memory
 
 
 class Alert(msgspec.Struct, frozen=True, kw_only=True):
@@ -142,5 +157,6 @@ MESSAGES = {
     "FaultEstimate": FaultEstimate,
     "VesselHealth": VesselHealth,
     "Alert": Alert,
+    "WorkerStats": WorkerStats,
     "FleetStatus": FleetStatus,
 }

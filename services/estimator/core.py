@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 from schemas.codec import DecodeError, decode, finite_fields
 from schemas.keys import BadKey, parse_vessel_key
-from schemas.messages import FaultEstimate, GnssFix, GnssQuality, LinkHealth, PropulsionCommand, VesselHealth
+from schemas.messages import FaultEstimate, GnssFix, GnssQuality, LinkHealth, PropulsionCommand, VesselHealth, WorkerStats
 from services.estimator.hulls import HullStore
 from services.estimator.rendezvous import owner
 from services.burstlog import BurstLog
@@ -287,7 +287,7 @@ class EstimatorCore:
             port_excited=est.side_excited["port"] and judged, stbd_excited=est.side_excited["stbd"] and judged,
             port_excitation=excitation["port"], stbd_excitation=excitation["stbd"],
             theta_a=est.theta.get("theta_a"), theta_r=est.theta.get("theta_r"),
-            state=est.state, hull=state.hull, worker=self.worker, fixes=state.fixes,
+            state=est.state, hull=state.hull, worker=self.worker, fixes=state.fixes, seq=state.last_seq,
         )  # fmt: skip
 
     def health_message(self, vessel: str, wall_s: float | None) -> VesselHealth:
@@ -313,3 +313,13 @@ class EstimatorCore:
             rejected=dict(rejected),
             worker=self.worker,
         )
+
+    def stats(self, wall_s: float, cpu_s: float, rss_mb: float) -> WorkerStats:
+        """The worker's own counters (its process figures come from the shell)."""
+        refused = sum(sum(s.rejected.values()) for s in self.vessels.values())
+        refused += sum(sum(t.rejections.values()) for t in self.fleet.twins.values())
+        return WorkerStats(
+            wall_time_s=wall_s, worker=self.worker, workers=sorted(self.workers), vessels=len(self.vessels),
+            fixes_processed=self.processed_fixes, fixes_refused=refused,
+            lost_by_seq=sum(s.lost_by_seq for s in self.vessels.values()), cpu_s=cpu_s, rss_mb=rss_mb,
+        )  # fmt: skip

@@ -1,10 +1,13 @@
 """The estimator's Zenoh shell: subscribe, hand samples to the core, publish what it returns.
 
 Samples are received with FifoChannel handlers and worked off in this loop, never inside a
-Zenoh callback (a slow callback stalls every subscriber of its session, DESIGN 6).
+Zenoh callback (a slow callback stalls every subscriber of its session, DESIGN 6). The
+queryable propwatch/workers/<id> answers with the worker's WorkerStats.
 """
 
 import logging
+import os
+import resource
 import time
 
 import zenoh
@@ -20,6 +23,15 @@ log = logging.getLogger("propwatch.estimator")
 MEMBERSHIP_SETTLE_S = 0.5  # hear the other workers before claiming any vessel
 
 
+def rss_mb() -> float:
+    """Resident memory now (Linux), else the peak."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: float = 0.01, encoding: str = JSON, keys: str = "fleet/*") -> None:
     """``keys`` narrows the vessels this worker listens to (e.g. fleet/site-a-*), a key
     expression for fleet/<v>; ownership among the workers still decides who judges which."""
@@ -31,12 +43,17 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
     faults = session.declare_subscriber(all_vessels("fault"), fifo(50000))
     members = session.liveliness().declare_subscriber(f"{WORKERS}/*", fifo(1000), history=True)
     token = session.liveliness().declare_token(worker_key(core.worker))
+    stats = session.declare_queryable(worker_key(core.worker), fifo(100))
     live = {core.worker}
     settle_until = time.monotonic() + MEMBERSHIP_SETTLE_S
     log.info("estimator %s up", core.worker)
     try:
         while not stop.is_set():
             busy = False
+            for query in drain(stats):
+                with query:  # answered here, between steps: a query waits at most one step
+                    reply = core.stats(time.time(), time.process_time(), rss_mb())
+                    query.reply(worker_key(core.worker), encode(reply, encoding), encoding=zenoh.Encoding(encoding))
             for sample in drain(members):
                 try:
                     worker = parse_worker_key(sample.key_expr)
@@ -64,6 +81,6 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
                 stop.wait(poll_s)
     finally:
         token.undeclare()
-        for sub in (gnss, commands, faults, members):
+        for sub in (gnss, commands, faults, members, stats):
             sub.undeclare()
         log.info("estimator %s down after %d fixes", core.worker, core.processed_fixes)

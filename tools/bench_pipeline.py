@@ -1,0 +1,336 @@
+"""The whole estimator pipeline over real Zenoh: fixes in, estimates out (issue 7).
+
+    python tools/bench_pipeline.py --vessels V --rate R --duration S [--workers N]
+        [--estimate-every-fix] [--publishers P] [--takeover kill|freeze] [--lease S] --json
+
+An in-process router; P publisher processes (spawn) emitting V vessels' PropulsionCommand and
+GnssFix at R Hz each, spread evenly over each period (t_s = wall time at put, seq counting up);
+N estimator worker processes running the real EstimatorCore + run_estimator; a measuring
+subscriber on fleet/*/fault in this process. Prints one JSON object:
+
+- offered_fixes_per_s: fixes put per second over the publishing window;
+- processed_fixes_per_s: from the workers' own counters (their queryable propwatch/workers/<id>),
+  over the same window; lost_fixes: fixes offered and never processed (each fix has a seq, so
+  that is what their seq gaps plus the tail would count; lost_by_seq is the workers' own gap count);
+- latency_ms {p50, p99, max}: fix put -> receipt of the FaultEstimate that includes it (its t_s
+  is that fix's); with --estimate-every-fix every fix has one, otherwise one a vessel second;
+- raw_zenoh_msgs_per_s: the same payloads, publishers unpaced, into the same number of
+  receiver processes that only count (the denominator); ratio_to_raw: processed fixes over the
+  raw fixes per second (each fix travels with one command in both);
+- worker_cpu_s, rss_mb (per worker), rss_per_vessel_kb: resident growth from the idle worker;
+- with N >= 2: shares (each worker's part of the processed fixes), duplicates (fixes estimated
+  by two workers; needs --estimate-every-fix), and a take-over: another burst of load, one
+  worker killed (or frozen: SIGSTOP, which only the lease reveals) after 1 s, and takeover_s,
+  the time until the survivors publish estimates for every vessel it had.
+"""
+
+import argparse
+import json
+import math
+import multiprocessing
+import os
+import platform
+import signal
+import threading
+import time
+
+import zenoh
+
+from schemas.codec import JSON, MSGPACK, decode, encode
+from schemas.keys import WORKERS, all_vessels, vessel_key
+from schemas.messages import FaultEstimate, GnssFix, PropulsionCommand, WorkerStats
+from services.runtime import drain, free_tcp_endpoint, zenoh_config
+
+COURSE_DEG, SPEED_MPS, RPM = 45.0, 1.5, 690.0  # a steady leg: nothing for the twin to refuse
+M_PER_DEG = 111_320.0
+
+
+def _config(endpoint: str, lease_s: float, mode: str = "client") -> zenoh.Config:
+    config = zenoh_config(mode=mode, connect=[] if mode == "router" else [endpoint], listen=[endpoint] if mode == "router" else None)
+    config.insert_json5("transport/link/tx/lease", str(int(lease_s * 1000)))
+    return config
+
+
+def _vessels(count: int) -> list[str]:
+    return [f"b{i:05d}" for i in range(count)]
+
+
+def publish(endpoint, lease_s, first, vessels, rate_hz, start_wall, duration_s, seq0, encoding, done) -> None:
+    """Each vessel puts a command then a fix every 1/rate_hz s, vessel i at phase i/len of the
+    period; rate_hz 0: back to back, as fast as the process can. Reports (fixes, seconds)."""
+    with zenoh.open(_config(endpoint, lease_s)) as session:
+        enc = zenoh.Encoding(encoding)
+        pubs = [(session.declare_publisher(vessel_key(v, "propulsion"), encoding=enc), session.declare_publisher(vessel_key(v, "gnss"), encoding=enc)) for v in vessels]
+        lat0 = [60.0 + (first + i) * 1e-3 for i in range(len(vessels))]
+        dlat = SPEED_MPS * math.cos(math.radians(COURSE_DEG)) / M_PER_DEG
+        dlon = [SPEED_MPS * math.sin(math.radians(COURSE_DEG)) / (M_PER_DEG * math.cos(math.radians(lat))) for lat in lat0]
+        slot_s = 1.0 / (rate_hz * len(vessels)) if rate_hz > 0 else 0.0
+        while time.time() < start_wall:
+            time.sleep(0.001)
+        end, sent, n = start_wall + duration_s, 0, len(vessels)
+        while True:
+            due = start_wall + sent * slot_s
+            now = time.time()
+            if now >= end:
+                break
+            if due > now + 0.001:
+                time.sleep(due - now)
+                continue
+            i, seq = sent % n, seq0 + sent // n
+            command, gnss = pubs[i]
+            command.put(encode(PropulsionCommand(t_s=time.time(), port_rpm_cmd=RPM, stbd_rpm_cmd=RPM, seq=seq), encoding))
+            t = time.time()
+            age = t - start_wall
+            fix = GnssFix(t_s=t, lat_deg=lat0[i] + dlat * age, lon_deg=10.0 + dlon[i] * age, sog_mps=SPEED_MPS, cog_deg=COURSE_DEG, seq=seq)
+            gnss.put(encode(fix, encoding))
+            sent += 1
+        for pair in pubs:
+            for pub in pair:
+                pub.undeclare()
+    done.put((sent, time.time() - start_wall))
+
+
+def estimate(endpoint, lease_s, worker, publish_period_s, stop) -> None:
+    from services.estimator.core import EstimatorCore
+    from services.estimator.service import run_estimator
+
+    with zenoh.open(_config(endpoint, lease_s)) as session:
+        run_estimator(session, EstimatorCore(worker, publish_period_s=publish_period_s), stop)
+
+
+def count_raw(endpoint, lease_s, stop, ready, done) -> None:
+    """What a worker receives, counted and dropped: the transport alone."""
+    with zenoh.open(_config(endpoint, lease_s)) as session:
+        channels = [session.declare_subscriber(all_vessels(t), zenoh.handlers.FifoChannel(200000)) for t in ("gnss", "propulsion")]
+        ready.set()
+        got, first, last = 0, None, None
+        while not stop.is_set():
+            n = sum(1 for ch in channels for _ in drain(ch))
+            if n:
+                last = time.time()
+                first = first or last
+                got += n
+            else:
+                time.sleep(0.001)
+    done.put((got, first, last))
+
+
+class Watch:
+    """The measuring subscriber: every FaultEstimate's latency, who estimated what, and when."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.channel = session.declare_subscriber(all_vessels("fault"), zenoh.handlers.FifoChannel(1_000_000))
+        self.latency_s: list[float] = []
+        self.by_fix: dict[tuple[str, int], set[str]] = {}  # (vessel, seq) -> workers that estimated it
+        self.worker_of: dict[str, str] = {}  # vessel -> the worker of its latest estimate
+        self.first_from: dict[tuple[str, str], float] = {}  # (vessel, worker) -> first receipt after mark
+        self.mark = math.inf
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            samples = list(drain(self.channel))
+            now = time.time()
+            if not samples:
+                time.sleep(0.0005)
+                continue
+            with self.lock:
+                for sample in samples:
+                    est = decode(sample.payload.to_bytes(), str(sample.encoding), FaultEstimate)
+                    self.latency_s.append(now - est.t_s)
+                    self.worker_of[est.vessel] = est.worker
+                    if est.seq is not None:
+                        self.by_fix.setdefault((est.vessel, est.seq), set()).add(est.worker)
+                    if now >= self.mark:
+                        self.first_from.setdefault((est.vessel, est.worker), now)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+
+
+def query_stats(session: zenoh.Session, timeout_s: float = 10.0) -> dict[str, WorkerStats]:
+    out = {}
+    for reply in session.get(f"{WORKERS}/*", timeout=timeout_s):
+        if reply.ok is not None:
+            stats = decode(reply.ok.payload.to_bytes(), str(reply.ok.encoding), WorkerStats)
+            out[stats.worker] = stats
+    return out
+
+
+def _all_up(stats: dict[str, WorkerStats], n: int) -> dict[str, WorkerStats] | None:
+    """The stats, once every worker answers and sees all the others."""
+    return stats if len(stats) == n and all(len(x.workers) == n for x in stats.values()) else None
+
+
+def _percentiles_ms(values: list[float]) -> dict:
+    if not values:
+        return {"p50": None, "p99": None, "max": None}
+    v = sorted(values)
+    pick = lambda q: round(1000.0 * v[min(len(v) - 1, int(q * len(v)))], 2)  # noqa: E731
+    return {"p50": pick(0.50), "p99": pick(0.99), "max": round(1000.0 * v[-1], 2)}
+
+
+def _start_publishers(ctx, endpoint, args, names, start_wall, duration_s, rate_hz, seq0=0):
+    done = ctx.Queue()
+    chunk = math.ceil(len(names) / args.publishers)
+    procs = []
+    for k in range(args.publishers):
+        part = names[k * chunk : (k + 1) * chunk]
+        if part:
+            p = ctx.Process(target=publish, args=(endpoint, args.lease, k * chunk, part, rate_hz, start_wall, duration_s, seq0, args.encoding, done))
+            p.start()
+            procs.append(p)
+    return procs, done
+
+
+def _join_publishers(procs, done) -> tuple[int, float]:
+    results = [done.get(timeout=600) for _ in procs]
+    for p in procs:
+        p.join()
+    return sum(r[0] for r in results), max(r[1] for r in results)
+
+
+def _wait(predicate, timeout_s: float, poll_s: float = 0.2):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll_s)
+    return predicate()
+
+
+def measure_raw(ctx, endpoint, args, names) -> float:
+    """Messages per second the receivers take when the publishers put as fast as they can."""
+    stop, done, receivers = ctx.Event(), ctx.Queue(), []
+    for _ in range(args.workers):
+        ready = ctx.Event()
+        p = ctx.Process(target=count_raw, args=(endpoint, args.lease, stop, ready, done))
+        p.start()
+        ready.wait(60)
+        receivers.append(p)
+    time.sleep(0.5)  # subscriptions reach the router
+    procs, pub_done = _start_publishers(ctx, endpoint, args, names, time.time() + 3.0, min(args.duration, 5.0), rate_hz=0.0)
+    _join_publishers(procs, pub_done)
+    time.sleep(1.0)
+    stop.set()
+    counts = [done.get(timeout=60) for _ in receivers]
+    for p in receivers:
+        p.join()
+    got = sum(c[0] for c in counts)
+    spans = [c[2] - c[1] for c in counts if c[1] is not None and c[2] > c[1]]
+    return got / max(spans) if spans else 0.0
+
+
+def run(args) -> dict:
+    ctx = multiprocessing.get_context("spawn")  # a forked child of a Zenoh process gets nothing
+    endpoint = free_tcp_endpoint()
+    names = _vessels(args.vessels)
+    period = 0.0 if args.estimate_every_fix else 1.0
+    result: dict = {"vessels": args.vessels, "rate_hz": args.rate, "duration_s": args.duration, "workers": args.workers,
+                    "publishers": args.publishers, "estimate_every_fix": args.estimate_every_fix, "encoding": args.encoding,
+                    "cpus": os.cpu_count(), "python": platform.python_version()}  # fmt: skip
+    with zenoh.open(_config(endpoint, args.lease, mode="router")), zenoh.open(_config(endpoint, args.lease)) as session:
+        result["raw_zenoh_msgs_per_s"] = round(measure_raw(ctx, endpoint, args, names))
+        watch = Watch(session)
+        stops = {f"w{k}": ctx.Event() for k in range(args.workers)}
+        workers = {w: ctx.Process(target=estimate, args=(endpoint, args.lease, w, period, stop)) for w, stop in stops.items()}
+        for p in workers.values():
+            p.start()
+        try:
+            idle = _wait(lambda: _all_up(query_stats(session), len(workers)), 60.0)
+            if not idle:
+                raise RuntimeError("the workers did not come up and see each other")
+            start_wall = time.time() + 2.0
+            procs, done = _start_publishers(ctx, endpoint, args, names, start_wall, args.duration, args.rate)
+            time.sleep(max(0.0, start_wall - time.time()))
+            at_start = query_stats(session)
+            offered, seconds = _join_publishers(procs, done)
+            at_end = query_stats(session)
+            processed = lambda s: sum(x.fixes_processed for x in s.values())  # noqa: E731
+            last = [-1]
+
+            def settled():  # processed stops growing (or everything is in)
+                s = query_stats(session)
+                now, before = processed(s), last[0]
+                last[0] = now
+                return s if now >= offered or now == before else None
+
+            final = _wait(settled, 60.0, poll_s=1.0)
+            span = sum(at_end[w].wall_time_s - at_start[w].wall_time_s for w in at_end) / len(at_end)
+            result["offered_fixes"] = offered
+            result["offered_fixes_per_s"] = round(offered / seconds, 1)
+            result["processed_fixes_per_s"] = round((processed(at_end) - processed(at_start)) / span, 1)
+            result["lost_fixes"] = offered - processed(final)
+            result["lost_by_seq"] = sum(x.lost_by_seq for x in final.values())
+            result["refused_fixes"] = sum(x.fixes_refused for x in final.values())
+            result["ratio_to_raw"] = round(result["processed_fixes_per_s"] / (result["raw_zenoh_msgs_per_s"] / 2), 5) if result["raw_zenoh_msgs_per_s"] else None
+            result["worker_cpu_s"] = {w: round(x.cpu_s - idle[w].cpu_s, 2) for w, x in final.items()}
+            result["rss_mb"] = {w: round(x.rss_mb, 1) for w, x in final.items()}
+            grown = sum(final[w].rss_mb - idle[w].rss_mb for w in final)
+            result["rss_per_vessel_kb"] = round(1024 * grown / args.vessels, 2)
+            with watch.lock:
+                result["latency_ms"] = _percentiles_ms(watch.latency_s)
+                result["estimates"] = len(watch.latency_s)
+                result["duplicates"] = sum(len(ws) > 1 for ws in watch.by_fix.values()) if args.estimate_every_fix else None
+            if args.workers > 1:
+                total = processed(final) or 1
+                result["shares"] = {w: round(x.fixes_processed / total, 3) for w, x in final.items()}
+                result.update(takeover(ctx, endpoint, args, names, workers, watch, seq0=offered // len(names) + 1))
+        finally:
+            for w, p in workers.items():
+                if p.is_alive():  # a killed one is not: its event may be left locked, never set it
+                    os.kill(p.pid, signal.SIGCONT)
+                    stops[w].set()
+            for p in workers.values():
+                p.join(timeout=15)
+                if p.is_alive():
+                    p.kill()
+            watch.close()
+    return result
+
+
+def takeover(ctx, endpoint, args, names, workers, watch, seq0) -> dict:
+    """Load again, stop one worker after 1 s, and time how long its vessels go unestimated."""
+    victim = sorted(workers)[0]
+    window_s = args.lease + 4.0 if args.takeover == "freeze" else 5.0
+    start_wall = time.time() + 2.0
+    procs, done = _start_publishers(ctx, endpoint, args, names, start_wall, window_s + 1.0, args.rate, seq0)
+    time.sleep(max(0.0, start_wall + 1.0 - time.time()))
+    with watch.lock:
+        mine = {v for v, w in watch.worker_of.items() if w == victim}
+        watch.mark = time.time()
+    os.kill(workers[victim].pid, signal.SIGKILL if args.takeover == "kill" else signal.SIGSTOP)
+    stopped = watch.mark
+    _join_publishers(procs, done)
+    time.sleep(1.0)
+    with watch.lock:
+        taken = [min((t for (v2, w), t in watch.first_from.items() if v2 == v and w != victim), default=None) for v in mine]
+    missing = sum(t is None for t in taken)
+    return {"takeover": args.takeover, "lease_s": args.lease, "moved_vessels": len(mine), "not_taken_over": missing,
+            "takeover_s": round(max(t for t in taken if t is not None) - stopped, 3) if mine and not missing else None}  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--vessels", type=int, default=1000)
+    parser.add_argument("--rate", type=float, default=5.0, help="fixes (and commands) per vessel per second")
+    parser.add_argument("--duration", type=float, default=10.0)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--publishers", type=int, default=1)
+    parser.add_argument("--estimate-every-fix", action="store_true", help="publish_period_s 0: an estimate per fix")
+    parser.add_argument("--takeover", choices=("kill", "freeze"), default="kill", help="how one of two workers stops")
+    parser.add_argument("--lease", type=float, default=10.0, help="Zenoh lease, s (the default of Zenoh)")
+    parser.add_argument("--encoding", default=JSON, choices=(JSON, MSGPACK))
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    args = parser.parse_args()
+    result = run(args)
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
