@@ -4,7 +4,8 @@ When a vessel sends no propulsion commands, the kinematic model is driven by the
 acceleration a and the course rate r that the fixes themselves imply: a non-uniform
 second-order backward difference of speed and (unwrapped) course over the last three fixes,
 saturated, then smoothed by first-order low-pass filters. The functions broadcast over
-numpy arrays; ``GnssInputEstimator`` holds one vessel's history.
+numpy arrays (``xp`` = SCALAR runs them on floats, as ``GnssInputEstimator`` does for the one
+vessel whose history it holds).
 """
 
 import math
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.twin.straightline import VECTOR
+from services.twin.straightline import SCALAR, VECTOR
 
 
 def wrap_pi(angle_rad, xp=VECTOR):
@@ -22,9 +23,9 @@ def wrap_pi(angle_rad, xp=VECTOR):
     return xp.where(wrapped <= -np.pi, np.pi, wrapped)
 
 
-def unwrap_next_rad(previous_rad, angle_rad):
+def unwrap_next_rad(previous_rad, angle_rad, xp=VECTOR):
     """The representative of ``angle_rad`` nearest to ``previous_rad`` (COG wraps at 360 deg)."""
-    return previous_rad + wrap_pi(angle_rad - previous_rad)
+    return previous_rad + wrap_pi(angle_rad - previous_rad, xp)
 
 
 def backward_difference_2(v_m, v_m1, v_m2, d1_s, d2_s):
@@ -37,14 +38,14 @@ def backward_difference_2(v_m, v_m1, v_m2, d1_s, d2_s):
     return ((1.0 - alpha) * v_m + alpha * v_m1 - v_m2) / ((1.0 - alpha) * d1_s + d2_s)
 
 
-def saturate(value, limit):
+def saturate(value, limit, xp=VECTOR):
     """Clip to [-limit, limit]."""
-    return np.clip(value, -limit, limit)
+    return xp.clip(value, -limit, limit)
 
 
-def lowpass_step(y_prev, x, dt_s, tau_s):
+def lowpass_step(y_prev, x, dt_s, tau_s, xp=VECTOR):
     """Eqs 5-6, y' = (x - y) / tau, discretised exactly for x held over dt (zero-order hold)."""
-    return y_prev + (1.0 - np.exp(-dt_s / tau_s)) * (x - y_prev)
+    return y_prev + (1.0 - xp.exp(-dt_s / tau_s)) * (x - y_prev)
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,14 +100,14 @@ class GnssInputEstimator:
         if restarted:
             self._t, self._speed, self._course = [], [], []
             self._a = self._r = 0.0
-            course = float(wrap_pi(cog_rad))
+            course = wrap_pi(cog_rad, SCALAR)
         elif low_speed:
             course = self._course[-1]
         elif self._course_held:  # moving off: the held course was never real, so differencing
-            course = float(wrap_pi(cog_rad))  # against it would invent a turn; restart from here
+            course = wrap_pi(cog_rad, SCALAR)  # against it would invent a turn; restart from here
             self._course = [course] * len(self._course)
         else:
-            course = float(unwrap_next_rad(self._course[-1], cog_rad))
+            course = unwrap_next_rad(self._course[-1], cog_rad, SCALAR)
         self._course_held = low_speed
         self._t = (self._t + [t_s])[-3:]
         self._speed = (self._speed + [sog_mps])[-3:]
@@ -115,10 +116,10 @@ class GnssInputEstimator:
         if len(self._t) >= 2:
             dt = self._t[-1] - self._t[-2]
             a_c, r_c = self._raw_derivatives()
-            a_c = float(saturate(a_c, cfg.a_max_mps2))
-            r_c = float(saturate(r_c, cfg.r_max_radps))
-            self._a = float(lowpass_step(self._a, a_c, dt, cfg.tau_a_s))
-            self._r = float(lowpass_step(self._r, r_c, dt, cfg.tau_r_s))
+            a_c = saturate(a_c, cfg.a_max_mps2, SCALAR)
+            r_c = saturate(r_c, cfg.r_max_radps, SCALAR)
+            self._a = lowpass_step(self._a, a_c, dt, cfg.tau_a_s, SCALAR)
+            self._r = lowpass_step(self._r, r_c, dt, cfg.tau_r_s, SCALAR)
         return GnssInputs(self._a, self._r, course, len(self._t), low_speed, restarted)
 
     def _raw_derivatives(self) -> tuple[float, float]:

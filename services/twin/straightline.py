@@ -14,7 +14,7 @@ the source twice:
   by zero and math domain errors raise (ArithmeticError, ValueError) where numpy gives inf/NaN.
 
 The traced function reaches the math through ``xp`` (cos, sin, exp, expm1, sqrt, where, lor,
-lnot, isfinite) and the operators + - * / % abs and comparisons, so the same function also runs
+lnot, isfinite, clip) and the operators + - * / % abs and comparisons, so the same function also runs
 directly on numpy arrays with ``VECTOR`` (the dense model transition does).
 """
 
@@ -29,10 +29,11 @@ Number = (int, float, bool)
 SCALAR = SimpleNamespace(
     cos=math.cos, sin=math.sin, exp=math.exp, expm1=math.expm1, sqrt=math.sqrt, isfinite=math.isfinite,
     where=lambda c, a, b: a if c else b, lor=lambda a, b: a or b, lnot=lambda a: not a,
+    clip=lambda v, lo, hi: min(max(v, lo), hi),
 )  # fmt: skip
 VECTOR = SimpleNamespace(
     cos=np.cos, sin=np.sin, exp=np.exp, expm1=np.expm1, sqrt=np.sqrt, isfinite=np.isfinite,
-    where=np.where, lor=np.logical_or, lnot=np.logical_not,
+    where=np.where, lor=np.logical_or, lnot=np.logical_not, clip=np.clip,
 )  # fmt: skip
 _FUNCTIONS = tuple(vars(SCALAR))
 _NAME = re.compile(r"\b[av]\d+\b")
@@ -244,8 +245,9 @@ def cholesky(a, xp):
     low = [[0.0] * size for _ in range(size)]
     for j in range(size):
         low[j][j] = xp.sqrt(a[j][j] - sum(low[j][k] * low[j][k] for k in range(j)))
+        inverse = 1.0 / low[j][j]  # one division a column: a product is cheaper than a quotient
         for i in range(j + 1, size):
-            low[i][j] = (a[i][j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
+            low[i][j] = (a[i][j] - sum(low[i][k] * low[j][k] for k in range(j))) * inverse
     return low
 
 
@@ -253,7 +255,8 @@ def forward_solve(low, b):
     """L^-1 b for lower-triangular L and b a matrix (a list of rows)."""
     out = []
     for i, row in enumerate(b):
-        out.append([(b_ij - sum(low[i][k] * out[k][j] for k in range(i))) / low[i][i] for j, b_ij in enumerate(row)])
+        inverse = 1.0 / low[i][i]  # the same line as cholesky's: traced once
+        out.append([(b_ij - sum(low[i][k] * out[k][j] for k in range(i))) * inverse for j, b_ij in enumerate(row)])
     return out
 
 
@@ -262,5 +265,5 @@ def backward_solve(low, v):
     size = len(v)
     out = [0.0] * size
     for i in reversed(range(size)):
-        out[i] = (v[i] - sum(low[k][i] * out[k] for k in range(i + 1, size))) / low[i][i]
+        out[i] = (v[i] - sum(low[k][i] * out[k] for k in range(i + 1, size))) * (1.0 / low[i][i])
     return out

@@ -316,10 +316,11 @@ class Twin:
         per_side = level if isinstance(self.model, OtterModel) else np.full(2, level.min())
         return dict(zip(SIDES, per_side.tolist()))
 
-    def _side_losses(self, u: np.ndarray):
-        """(loss, loss_std, side_excited) per propeller, each a pair (port, stbd)."""
+    def _side_losses(self, u: np.ndarray, std: np.ndarray):
+        """(loss, loss_std, side_excited) per propeller, each a pair (port, stbd), from theta
+        and its 1-sigma ``std``."""
         bank, slot = self.bank, self._slot
-        theta, std = bank.theta[slot], bank.theta_std(slot)[0]
+        theta = bank.theta[slot]
         enough = bank.excitation[slot] >= self.config.tuning.excitation_min
         if isinstance(self.model, OtterModel):
             return theta, std, enough
@@ -336,14 +337,15 @@ class Twin:
     def _estimate(self, t_s, status, excited, u, low_speed) -> Estimate:
         bank, slot, m = self.bank, self._slot, self.model
         names = m.theta_names
-        loss, loss_std, side_excited = self._side_losses(u)
+        std = bank.theta_std(slot)[0]
+        loss, loss_std, side_excited = self._side_losses(u, std)
         return Estimate(
             t_s=t_s,
             model=m.name,
             status=status,
             state=dict(zip(m.state_names, bank.x[slot].tolist())),
             theta=dict(zip(names, bank.theta[slot].tolist())),
-            theta_std=dict(zip(names, bank.theta_std(slot)[0].tolist())),
+            theta_std=dict(zip(names, std.tolist())),
             excitation=dict(zip(names, bank.excitation[slot].tolist())),
             excited=dict(zip(names, (bool(e) for e in excited))),
             inputs=dict(zip(m.input_names, u.tolist())),
