@@ -17,5 +17,5 @@ def test_bench_twin_prints_json_per_model():
     results = json.loads(done.stdout)
     assert [r["model"] for r in results] == ["kinematic", "otter"]
     for result in results:
-        assert set(result["batched_steps_per_s"]) == {"1", "3"}
+        assert set(result["batched_steps_per_s"]) == {"1", "3"} and set(result["scattered_steps_per_s"]) == {"3"}
         assert result["single_vessel_steps_per_s"] > 0 and result["twin_fixes_per_s"] > 0

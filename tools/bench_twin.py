@@ -3,9 +3,10 @@
     python tools/bench_twin.py --json [--sizes 1,100,10000] [--seconds 2]
 
 Prints a JSON list, one object per model: batched_steps_per_s per fleet size (one bank stepping
-all V vessels each call), single_vessel_steps_per_s (the per-vessel fallback: 100 vessels in
-one bank, stepped one call each) and twin_fixes_per_s (the per-vessel Twin facade: validation,
-geodesy, GNSS inputs and the filter).
+all V vessels each call), scattered_steps_per_s (V vessels on every other slot of a bank, so
+the step gathers and scatters), single_vessel_steps_per_s (the per-vessel fallback: 100 vessels
+in one bank, stepped one call each) and twin_fixes_per_s (the per-vessel Twin facade:
+validation, geodesy, GNSS inputs, the filter and the estimate).
 """
 
 import argparse
@@ -31,16 +32,20 @@ def _rate(run_once, units_per_call: int, seconds: float) -> float:
     return units_per_call * calls / (time.perf_counter() - start)
 
 
-def bench_bank(model_name: str, vessels: int, seconds: float, one_at_a_time: bool = False) -> float:
+def bench_bank(model_name: str, vessels: int, seconds: float, mode: str = "fleet") -> float:
+    """mode: "fleet" steps all V vessels in one call; "scattered" steps V vessels that are every
+    other slot of a bank of 2 V (a worker whose vessels' fixes do not all arrive together:
+    gathered and scattered); "one" steps them one call each (the per-vessel fallback)."""
     rng = np.random.default_rng(0)
     model = MODELS[model_name]()
-    bank = AekfBank(model, TwinConfig(model=model_name).tuning, capacity=vessels)
+    size = 2 * vessels if mode == "scattered" else vessels
+    bank = AekfBank(model, TwinConfig(model=model_name).tuning, capacity=size)
     m, p = model.n_measured, len(model.theta_names)
-    slots = np.array([bank.add(rng.normal(size=m)) for _ in range(vessels)])
+    slots = np.array([bank.add(rng.normal(size=m)) for _ in range(size)])[:: size // vessels]
     y = rng.normal(size=(vessels, m))
     u = rng.normal(size=(vessels, p))
     dt = np.full(vessels, 0.2)
-    if not one_at_a_time:
+    if mode != "one":
         return _rate(lambda: bank.step(slots, y, u, dt), vessels, seconds)
 
     def each():
@@ -76,7 +81,8 @@ def main() -> None:
             {
                 "model": name,
                 "batched_steps_per_s": {str(v): round(bench_bank(name, v, args.seconds)) for v in sizes},
-                "single_vessel_steps_per_s": round(bench_bank(name, 100, args.seconds, one_at_a_time=True)),
+                "scattered_steps_per_s": {str(v): round(bench_bank(name, v, args.seconds, "scattered")) for v in sizes if v > 1},
+                "single_vessel_steps_per_s": round(bench_bank(name, 100, args.seconds, "one")),
                 "twin_fixes_per_s": round(bench_twin(name, args.seconds)),
                 "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}, numpy {np.__version__}",
             }

@@ -342,18 +342,24 @@ class AekfBank:
 
     def _step_many(self, slots: np.ndarray, y: np.ndarray, u: np.ndarray, dt: np.ndarray) -> StepResult:
         """All stepped vessels at once, a (k,) array per entry. Consecutive slots (a fleet
-        stepping together) are read and written in place; others are gathered and scattered."""
+        stepping together) are read and written in place; others are gathered and scattered,
+        only the entries the step reads and writes."""
         k = len(slots)
         consecutive = bool(np.all(np.diff(slots) == 1))
-        block = self._buf[:, slots[0] : slots[0] + k] if consecutive else self._buf[:, slots]
-        args = [block[r] for r in self._in_rows] + list(np.ascontiguousarray(y.T)) + list(np.ascontiguousarray(u.T)) + [dt]
+        if consecutive:
+            block = self._buf[:, slots[0] : slots[0] + k]
+            state = [block[r] for r in self._in_rows]
+        else:
+            state = list(self._buf[self._in_rows[:, None], slots])
+        args = state + list(np.ascontiguousarray(y.T)) + list(np.ascontiguousarray(u.T)) + [dt]
         with np.errstate(all="ignore"):  # a non-finite vessel is reset below
             out = self.program.vector(*args)
         written = len(self._out_rows)
         for row, value in zip(self._out_rows, out[:written]):
-            block[row] = value
-        if not consecutive:
-            self._buf[:, slots] = block
+            if consecutive:
+                block[row] = value
+            else:
+                self._buf[row, slots] = value
         finite = np.broadcast_to(out[-1], (k,))
         if not finite.all():
             for i in np.flatnonzero(~finite):
