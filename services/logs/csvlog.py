@@ -1,5 +1,8 @@
 """CSV fix logs: a header row naming the columns (any order, unknown ones ignored), then one
-fix per row. Bad rows are counted by reason and skipped; only a bad header is fatal."""
+fix per row. Bad rows are counted by reason and skipped; only a bad header is fatal.
+
+A row is one line: a quoted field never runs on to the next line, so a stray quote costs its
+own row, not every row after it (which the csv module would read into one field)."""
 
 from __future__ import annotations
 
@@ -37,6 +40,7 @@ MISSING_VALUE = "missing_value"
 NOT_A_NUMBER = "not_a_number"
 TIME_OUT_OF_RANGE = "time_out_of_range"
 RPM_OUT_OF_RANGE = "rpm_out_of_range"
+UNPARSABLE_ROW = "unparsable_row"  # the csv module refused the line (a field over its size limit)
 
 # float() also takes "1_000", " 12 " and "infinity"; a log cell should be a plain decimal.
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
@@ -46,6 +50,17 @@ _NON_FINITE = {"nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity", "+infin
 class _BadRow(Exception):
     def __init__(self, reason: str):
         self.reason = reason
+
+
+def _rows(text: str):
+    """Each non-blank line's cells, or None for a line the csv module cannot split."""
+    for line in io.StringIO(text, newline=None):  # splits at "\n", "\r\n" and "\r" only
+        try:
+            row = next(csv.reader([line]), [])
+        except csv.Error:
+            row = None
+        if row is None or any(cell.strip() for cell in row):
+            yield row
 
 
 def _number(cell: str, required: bool) -> float | None:
@@ -123,9 +138,11 @@ def read_csv(path: str | Path) -> tuple[list[LogFix], LogReport]:
     path = str(path)
     report = LogReport(path=path, format="csv")
     text = Path(path).read_bytes().decode("utf-8-sig", errors="replace")
-    rows = (row for row in csv.reader(io.StringIO(text, newline="")) if any(c.strip() for c in row))
-    header = next(rows, None)
+    rows = _rows(text)
+    header = next(rows, [])
     if header is None:
+        raise NoUsableFix(f"{path}: the CSV header row cannot be read", report)
+    if not header:
         raise NoUsableFix(f"{path}: empty CSV file (no header row)", report)
     col = _header_index(path, header)
     fixes: list[LogFix] = []
@@ -133,6 +150,8 @@ def read_csv(path: str | Path) -> tuple[list[LogFix], LogReport]:
         report.lines += 1
         report.records += 1
         try:
+            if row is None:
+                raise _BadRow(UNPARSABLE_ROW)
             if len(row) != len(header):
                 raise _BadRow(FIELD_COUNT)
             fix = _row_fix(row, col)
