@@ -201,7 +201,8 @@ def test_a_vessel_fix_reaches_the_real_estimators_and_the_fleet_status(fleet, tm
     assert wait_for(lambda: all(core.workers == {"w1", "w2"} for core in estimators), 5.0)
     sim = SimConfig(straight_path(), duration_s=30.0, seed=1)  # paced: puts drop under congestion, as on a radio link
     fleet.start(run_vessel, fleet.session("vessels/a", fleet.quic), "a", open_source("sim:", sim), speed=10.0, linger=True)
-    assert wait_for(lambda: any(f.vessel == "a" and f.fixes > 0 for f in faults()), 10.0)
+    assert wait_for(lambda: sum(core.processed_fixes for core in estimators) == 150, 10.0)  # every fix got through
+    assert wait_for(lambda: any(f.vessel == "a" and f.fixes > 0 for f in faults()), 5.0)
     assert wait_for(lambda: any(h.vessel == "a" for h in health()), 10.0)
     assert {f.vessel for f in faults()} == {"a"}
     assert {f.worker for f in faults()} <= {"w1", "w2"}
@@ -218,10 +219,14 @@ def test_a_vessel_speaks_only_for_itself_and_hears_nothing(fleet):
     a_hears = [inbox(a, key) for key in ("fleet/b/gnss", "fleet/**")]
     time.sleep(0.3)  # declarations propagated
     tokens = [a.liveliness().declare_token(key) for key in ("fleet/b/alive", "fleet/a/alive")]  # b's is denied
-    a.put("fleet/b/gnss", b"a posing as b")  # denied
-    a.put("fleet/a/fault", b"a forging its own estimate")  # denied: a shore key, even for itself
-    a.put("fleet/a/gnss", b"a")
-    b.put("fleet/b/gnss", b"b")
+    # publishers, as the vessel agent sends; they send only when told of a matching subscriber,
+    # so the denials below are the router's
+    posing, forging = a.declare_publisher("fleet/b/gnss"), a.declare_publisher("fleet/a/fault")
+    assert wait_for(lambda: posing.matching_status.matching and forging.matching_status.matching, 2.0)
+    posing.put(b"a posing as b")  # denied
+    forging.put(b"a forging its own estimate")  # denied: a shore key, even for itself
+    a.declare_publisher("fleet/a/gnss").put(b"a")
+    b.declare_publisher("fleet/b/gnss").put(b"b")
     assert wait_for(lambda: len(fixes()) >= 2, 5.0)
     time.sleep(0.3)  # anything else in flight lands
     assert sorted(fixes()) == [("fleet/a/gnss", b"a"), ("fleet/b/gnss", b"b")]

@@ -36,6 +36,7 @@ from schemas.keys import check_vessel_id, vessel_key
 ROOT = Path(__file__).resolve().parents[1]
 SHORE_ROLES = ("estimator", "aggregator", "tracer", "operator")
 ACL_SECTIONS = ("rules", "subjects", "policies")
+SEES_SUBSCRIBERS = "vessel-sees-subscribers"  # the rule every vessel shares (router.json5 says why)
 CA_DAYS, LEAF_DAYS = 3650, 825
 
 
@@ -140,7 +141,8 @@ def pki_vessels(pki: Path) -> list[str]:
 def vessel_acl(vessel: str) -> dict[str, dict]:
     """A vessel's ACL entries: it may put its own fixes and commands and declare its own
     liveliness token; nothing else (default deny), in particular not subscribe or query, and
-    not put the shore's keys (fault, health, alert) even for itself."""
+    not put the shore's keys (fault, health, alert) even for itself. It is told of the shore's
+    subscribers, without which its publishers would send nothing."""
     check_vessel_id(vessel)
     subject = f"vessel-{vessel}"
     return {
@@ -151,7 +153,7 @@ def vessel_acl(vessel: str) -> dict[str, dict]:
              "key_exprs": [vessel_key(vessel, "alive")]},
         ],  # fmt: skip
         "subjects": [{"id": subject, "cert_common_names": [vessel]}],
-        "policies": [{"id": subject, "rules": [f"{subject}-sends", f"{subject}-alive"], "subjects": [subject]}],
+        "policies": [{"id": subject, "rules": [f"{subject}-sends", f"{subject}-alive", SEES_SUBSCRIBERS], "subjects": [subject]}],
     }
 
 
