@@ -152,7 +152,8 @@ class Watch:
         self.thread.join()
 
 
-def query_stats(session: zenoh.Session, timeout_s: float = 10.0) -> dict[str, WorkerStats]:
+def query_stats(session: zenoh.Session, timeout_s: float = 30.0) -> dict[str, WorkerStats]:
+    """Every live worker's WorkerStats (a busy worker answers after its current step)."""
     out = {}
     for reply in session.get(f"{WORKERS}/*", timeout=timeout_s):
         if reply.ok is not None:

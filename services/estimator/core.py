@@ -31,6 +31,7 @@ from services.twin.twin import FixRejected, TwinConfig
 RATE_WINDOW_S = 10.0
 MAX_AHEAD_OF_WALL_S = 86400.0  # replays run ahead of the wall clock, but not by a day
 EVICT_AFTER_S = 3600.0  # wall seconds without an accepted fix before a vessel is forgotten
+ROUTES_MAX = 100_000  # keys whose owner is remembered (forgotten all at once beyond that)
 
 log = logging.getLogger("propwatch.estimator")
 
@@ -45,9 +46,10 @@ class VesselState:
     lost_by_seq: int = 0
     last_fix_wall_s: float | None = None
     latency_s: float | None = None
-    fix_times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=512))
+    fix_times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))  # for the rate
     gnss: GnssQuality = GnssQuality()
     next_publish_s: float = -math.inf
+    next_health_s: float = -math.inf
     estimate: object = None  # the twin's latest Estimate
     last_command: tuple[float, float, float] | None = None  # (t_s, port rpm, stbd rpm)
     learning: list = field(default_factory=list)  # fixes collected to learn the hull from
@@ -58,8 +60,11 @@ class VesselState:
 
 class EstimatorCore:
     def __init__(self, worker: str, hulls: HullStore | None = None, publish_period_s: float = 1.0, learn_s: float = 0.0,
-                 evict_after_s: float = EVICT_AFTER_S) -> None:  # fmt: skip
+                 evict_after_s: float = EVICT_AFTER_S, health_period_s: float | None = None) -> None:  # fmt: skip
+        """Estimates every ``publish_period_s`` of vessel time (0: one per fix); health every
+        ``health_period_s`` (by default the same, but at most once a vessel second)."""
         self.worker = worker
+        self.health_period_s = max(publish_period_s, 1.0) if health_period_s is None else health_period_s
         self.evict_after_s = evict_after_s
         self.learn_s = learn_s
         self.hulls = hulls or HullStore(None)
@@ -72,14 +77,16 @@ class EstimatorCore:
         self.last_published: dict[str, FaultEstimate] = {}  # any worker's, for warm starts
         self._queue: list[tuple[str, GnssFix | PropulsionCommand, float]] = []  # (vessel, message, arrival wall s)
         self.processed_fixes = 0
+        self._routes: dict[str, str | None] = {}  # key -> its vessel if we own it, else None
 
     # --- membership -------------------------------------------------------------------
     def owns(self, vessel: str) -> bool:
-        return owner(vessel, self.workers) == self.worker
+        return owner(vessel, self.workers) == self.worker  # a hash per worker: _vessel remembers it per key
 
     def set_workers(self, workers) -> list[str]:
         """New live membership; returns the vessels handed over (their twins are dropped)."""
         self.workers = set(workers) | {self.worker}
+        self._routes.clear()
         gone = [v for v in self.vessels if not self.owns(v)]
         for vessel in gone:
             self._forget(vessel)
@@ -88,12 +95,20 @@ class EstimatorCore:
     # --- edge -------------------------------------------------------------------------
     def _vessel(self, key: str, topic: str) -> str | None:
         try:
-            vessel, got = parse_vessel_key(key)
-        except BadKey as bad:
-            self.bad_keys[bad.reason] += 1
-            self._burst.warning(bad.reason, f"refused a sample on {key}: {bad}")
-            return None
-        if got != topic or not self.owns(vessel):
+            vessel = self._routes[key]
+        except KeyError:
+            try:
+                vessel, got = parse_vessel_key(key)
+            except BadKey as bad:  # never remembered: every one is counted
+                self.bad_keys[bad.reason] += 1
+                self._burst.warning(bad.reason, f"refused a sample on {key}: {bad}")
+                return None
+            if got != topic or not self.owns(vessel):
+                vessel = None
+            if len(self._routes) >= ROUTES_MAX:
+                self._routes.clear()
+            self._routes[key] = vessel
+        if vessel is None:
             return None
         if vessel not in self.vessels:
             self.vessels[vessel] = VesselState()
@@ -119,9 +134,12 @@ class EstimatorCore:
         return message
 
     def ingest_fault(self, key: str, payload: bytes, encoding: str) -> None:
-        """Another worker's (or our own) published estimate: the warm start if we take over."""
+        """Another worker's published estimate: the warm start if we take its vessel over (our own
+        vessels' are not kept: their twins are here)."""
         try:
             vessel, _ = parse_vessel_key(key)
+            if vessel in self.vessels:
+                return
             self.last_published[vessel] = decode(payload, encoding, FaultEstimate)
         except (BadKey, DecodeError):
             pass  # not ours to judge: the aggregator counts what it cannot read
@@ -197,17 +215,19 @@ class EstimatorCore:
             state.hull, state.learning = "learning", []
         last = self.last_published.get(vessel)
         theta0 = None
-        if last is not None and last.model == state.model:
+        if last is not None and last.model == state.model:  # used: from now on our twin knows better
             theta0 = (last.port_loss, last.stbd_loss) if state.model == "otter" else (last.theta_a, last.theta_r)
+            del self.last_published[vessel]
         return self.fleet.add(vessel, TwinConfig(model=state.model, hull=hull), theta0=theta0)
 
     # --- work -------------------------------------------------------------------------
     def step(self, wall_s: float) -> list[tuple[str, object]]:
         """Run the queued fixes; returns [(vessel, FaultEstimate | VesselHealth)] now due: an
-        estimate and health per publish period of vessel time, and health alone (at most once
-        a period of wall time) for a vessel with only rejections to report."""
+        estimate per publish period and a health per health period of vessel time, and health
+        alone (at most once a health period of wall time) for a vessel with only rejections to
+        report."""
         queue, self._queue = self._queue, []
-        out, published = [], set()
+        out, health_due = [], set()
         # Per vessel, commands and fixes in vessel-time order (a command applies from its t_s);
         # fixes of many vessels are stepped together between the commands that separate them.
         queue.sort(key=lambda item: (item[1].t_s, isinstance(item[1], GnssFix)))
@@ -217,24 +237,24 @@ class EstimatorCore:
                 continue  # handed over meanwhile
             if isinstance(message, PropulsionCommand):
                 if vessel in in_batch:
-                    self._step_batch(batch, out, published)
+                    self._step_batch(batch, out, health_due)
                     batch, in_batch = [], set()
                 self._apply_command(vessel, message)
             else:
                 self._twin(vessel)
                 batch.append((vessel, message, wall))
                 in_batch.add(vessel)
-        self._step_batch(batch, out, published)
+        self._step_batch(batch, out, health_due)
         for vessel, state in list(self.vessels.items()):
             if state.last_fix_wall_s is not None and wall_s - state.last_fix_wall_s > self.evict_after_s:
                 self._forget(vessel)  # silent for long: its memory goes, a return starts over
                 continue
-            if vessel in published or (state.dirty and wall_s - state.last_health_wall_s >= self.publish_period_s):
+            if vessel in health_due or (state.dirty and wall_s - state.last_health_wall_s >= self.health_period_s):
                 out.append((vessel, self.health_message(vessel, wall_s)))
                 state.dirty, state.last_health_wall_s = False, wall_s
         return out
 
-    def _step_batch(self, batch, out, published) -> None:
+    def _step_batch(self, batch, out, health_due) -> None:
         items = [(v, {"t_s": f.t_s, "lat_deg": f.lat_deg, "lon_deg": f.lon_deg, "sog_mps": f.sog_mps, "cog_deg": f.cog_deg})
                  for v, f, _ in batch]  # fmt: skip
         for (_, kwargs), (vessel, fix, wall), (_, result) in zip(items, batch, self.fleet.feed(items)):
@@ -251,7 +271,9 @@ class EstimatorCore:
             if result.t_s >= state.next_publish_s:  # every period of vessel time, even in a burst
                 state.next_publish_s = result.t_s + self.publish_period_s
                 out.append((vessel, self.fault_message(vessel, result)))
-                published.add(vessel)
+            if result.t_s >= state.next_health_s:
+                state.next_health_s = result.t_s + self.health_period_s
+                health_due.add(vessel)  # its health goes out after this step
             if state.hull == "learning":  # after publishing: this estimate is still the book hull's
                 self._learn(vessel, state, kwargs)
 
@@ -296,8 +318,8 @@ class EstimatorCore:
         rejected = collections.Counter(state.rejected)
         if twin is not None:
             rejected.update(twin.rejections)
-        times = state.fix_times
-        recent = [t for t in times if times and t >= times[-1] - RATE_WINDOW_S]
+        times = state.fix_times  # the last 64 fixes: at 5 Hz the whole window
+        recent = [t for t in times if t >= times[-1] - RATE_WINDOW_S] if times else []
         rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
         est = state.estimate
         age = None if state.last_fix_wall_s is None or wall_s is None else max(0.0, wall_s - state.last_fix_wall_s)

@@ -5,6 +5,7 @@ Zenoh callback (a slow callback stalls every subscriber of its session, DESIGN 6
 queryable propwatch/workers/<id> answers with the worker's WorkerStats.
 """
 
+import functools
 import logging
 import os
 import resource
@@ -21,6 +22,12 @@ from services.runtime import drain
 log = logging.getLogger("propwatch.estimator")
 
 MEMBERSHIP_SETTLE_S = 0.5  # hear the other workers before claiming any vessel
+
+
+@functools.lru_cache(maxsize=65536)
+def _key(vessel: str, topic: str) -> zenoh.KeyExpr:
+    """Parsed once per key: a put by KeyExpr costs half of one by string (5 against 10 us)."""
+    return zenoh.KeyExpr(vessel_key(vessel, topic))
 
 
 def rss_mb() -> float:
@@ -44,6 +51,7 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
     members = session.liveliness().declare_subscriber(f"{WORKERS}/*", fifo(1000), history=True)
     token = session.liveliness().declare_token(worker_key(core.worker))
     stats = session.declare_queryable(worker_key(core.worker), fifo(100))
+    wire = zenoh.Encoding(encoding)
     live = {core.worker}
     settle_until = time.monotonic() + MEMBERSHIP_SETTLE_S
     log.info("estimator %s up", core.worker)
@@ -53,7 +61,7 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
             for query in drain(stats):
                 with query:  # answered here, between steps: a query waits at most one step
                     reply = core.stats(time.time(), time.process_time(), rss_mb())
-                    query.reply(worker_key(core.worker), encode(reply, encoding), encoding=zenoh.Encoding(encoding))
+                    query.reply(worker_key(core.worker), encode(reply, encoding), encoding=wire)
             for sample in drain(members):
                 try:
                     worker = parse_worker_key(sample.key_expr)
@@ -76,7 +84,7 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
                 core.ingest_fix(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
             for vessel, message in core.step(time.time()):
                 topic = "fault" if isinstance(message, FaultEstimate) else "health"
-                session.put(vessel_key(vessel, topic), encode(message, encoding), encoding=zenoh.Encoding(encoding))
+                session.put(_key(vessel, topic), encode(message, encoding), encoding=wire)
             if not busy:
                 stop.wait(poll_s)
     finally:
