@@ -24,7 +24,6 @@ import zenoh
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 
-from schemas.codec import decode
 from schemas.messages import FaultEstimate, VesselHealth
 from services.aggregator.core import AggregatorCore
 from services.aggregator.journal import Journal
