@@ -122,7 +122,8 @@ def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, u: list, dt, 
     # with D = diag(lambda^1/2) on the directions this step excites and 1 elsewhere. When every
     # direction is excited this is exactly the paper's Lam, G and S; D = 1 keeps an unexcited
     # direction from winding up as lambda^-k. Frozen (nothing excited): G = 0, J held.
-    d = [xp.where(e, cfg.lam**0.5, 1.0) for e in excited]
+    # Masks enter as 0/1 factors, exact for finite values (np.where branches per vessel).
+    d = [1.0 + e * (cfg.lam**0.5 - 1.0) for e in excited]
     J_new = symmetric(p, lambda i, j: d[i] * J[i][j] * d[j] + info[i][j])
 
     x_pred = [f + bu for f, bu in zip(fx, matvec(B, u))]  # f(xhat) + B u
@@ -134,8 +135,9 @@ def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, u: list, dt, 
     z = [row[0] for row in forward_solve(L, [[e] for e in ytil])]
     # G ytil = S Om' Sig^-1 ytil = J^-1 Z'z, solved with J's own Cholesky factor
     L_J = cholesky(J_new, xp)
-    dtheta = [xp.where(frozen, 0.0, g) for g in backward_solve(L_J, [r[0] for r in forward_solve(L_J, [[e] for e in matvec(Zt, z)])])]
-    J_new = symmetric(p, lambda i, j: xp.where(frozen, J[i][j], J_new[i][j]))
+    thawed = 1.0 - frozen
+    dtheta = [g * thawed for g in backward_solve(L_J, [r[0] for r in forward_solve(L_J, [[e] for e in matvec(Zt, z)])])]
+    J_new = symmetric(p, lambda i, j: J[i][j] * frozen + J_new[i][j] * thawed)
     theta_new = [t + dt_ for t, dt_ in zip(theta, dtheta)]  # eq 26
     K_ytil = matvec(Wt, z)
     Ups_dtheta = matvec(Ups_new, dtheta)

@@ -15,11 +15,14 @@ import numpy as np
 
 from services.twin.straightline import SCALAR, VECTOR
 
+TAU = 2.0 * math.pi
+
 
 def wrap_pi(angle_rad, xp=VECTOR):
     """Wrap into (-pi, pi]; ``xp`` as in services.twin.straightline (the AEKF traces this)."""
-    wrapped = np.pi - (np.pi - angle_rad) % (2.0 * np.pi)
-    # the modulo of a tiny negative number rounds up to exactly 2 pi, which would give -pi
+    # angle + 2 pi k with k = floor((pi - angle) / 2 pi); floor, because np.remainder is ~100x
+    # slower. Rounding can land a hair outside [-pi, pi], or on -pi: clip, then -pi is pi.
+    wrapped = xp.clip(angle_rad + TAU * xp.floor((np.pi - angle_rad) / TAU), -np.pi, np.pi)
     return xp.where(wrapped <= -np.pi, np.pi, wrapped)
 
 

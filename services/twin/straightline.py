@@ -8,13 +8,16 @@ the source twice:
 
 - ``vector``: numpy's functions, each symbol one (V,) array, each line one vectorised
   operation over V vessels (no (V, n, n) matmuls, no batched LAPACK calls: at n = 5 those cost
-  ~1-3 ms per call at V = 10 000, as much as a hundred elementwise lines);
+  ~1-3 ms per call at V = 10 000, as much as a hundred elementwise lines). Not every line costs
+  the same: at V = 10 000 a product is ~5-10 us, np.where on a mixed mask ~110 us (it branches),
+  cos or sin ~300-450 us, np.remainder ~700 us; so the filter blends with 0/1 factors where a
+  mask varies between vessels, and angles wrap with floor;
 - ``scalar``: math's functions on Python floats, so one vessel's step is a few hundred float
   operations rather than ~80 numpy calls on 4 x 4 arrays (~1-5 us each). Python float division
   by zero and math domain errors raise (ArithmeticError, ValueError) where numpy gives inf/NaN.
 
 The traced function reaches the math through ``xp`` (cos, sin, exp, expm1, sqrt, where, lor,
-lnot, isfinite, clip) and the operators + - * / % abs and comparisons, so the same function also runs
+lnot, isfinite, clip, floor) and the operators + - * / % abs and comparisons, so the same function also runs
 directly on numpy arrays with ``VECTOR`` (the dense model transition does).
 """
 
@@ -29,11 +32,11 @@ Number = (int, float, bool)
 SCALAR = SimpleNamespace(
     cos=math.cos, sin=math.sin, exp=math.exp, expm1=math.expm1, sqrt=math.sqrt, isfinite=math.isfinite,
     where=lambda c, a, b: a if c else b, lor=lambda a, b: a or b, lnot=lambda a: not a,
-    clip=lambda v, lo, hi: min(max(v, lo), hi),
+    clip=lambda v, lo, hi: min(max(v, lo), hi), floor=math.floor,
 )  # fmt: skip
 VECTOR = SimpleNamespace(
     cos=np.cos, sin=np.sin, exp=np.exp, expm1=np.expm1, sqrt=np.sqrt, isfinite=np.isfinite,
-    where=np.where, lor=np.logical_or, lnot=np.logical_not, clip=np.clip,
+    where=np.where, lor=np.logical_or, lnot=np.logical_not, clip=np.clip, floor=np.floor,
 )  # fmt: skip
 _FUNCTIONS = tuple(vars(SCALAR))
 _NAME = re.compile(r"\b[av]\d+\b")
