@@ -10,11 +10,10 @@ import tomllib
 from pathlib import Path
 
 import pytest
+import yaml
 
 from services.cli import build_parser
 from tests.test_deploy import TLS_DIR, ZENOH, dockerfile_instructions, new_pki
-
-yaml = pytest.importorskip("yaml", reason="PyYAML reads the manifests: it belongs in the test extra")
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
