@@ -59,8 +59,8 @@ class Sym:
     def __truediv__(self, other): return self.tape.div(self, other)
     def __rtruediv__(self, other): return self.tape.div(other, self)
     def __mod__(self, other): return self.tape.binary("%", self, other)
-    def __neg__(self): return self.tape.line(f"-{self.name}")
-    def __abs__(self): return self.tape.line(f"abs({self.name})")
+    def __neg__(self): return self.tape.line("neg", self.name)
+    def __abs__(self): return self.tape.line("abs", self.name)
     def __lt__(self, other): return self.tape.binary("<", self, other)
     def __le__(self, other): return self.tape.binary("<=", self, other)
     def __gt__(self, other): return self.tape.binary(">", self, other)
@@ -83,8 +83,8 @@ class Tape:
     """The lines traced so far; identical lines are recorded once."""
 
     def __init__(self) -> None:
-        self.lines: list[tuple[str, str]] = []  # (name, expression)
-        self._seen: dict[str, Sym] = {}
+        self.lines: list[tuple[str, str, tuple[str, ...]]] = []  # (name, operation, operands)
+        self._seen: dict[tuple, Sym] = {}
         self.inputs: list[str] = []
 
     def input(self) -> Sym:
@@ -92,17 +92,18 @@ class Tape:
         self.inputs.append(name)
         return Sym(self, name)
 
-    def line(self, expression: str) -> Sym:
-        if expression not in self._seen:
+    def line(self, op: str, *operands: str) -> Sym:
+        key = (op, operands)
+        if key not in self._seen:
             name = f"v{len(self.lines)}"
-            self.lines.append((name, expression))
-            self._seen[expression] = Sym(self, name)
-        return self._seen[expression]
+            self.lines.append((name, op, operands))
+            self._seen[key] = Sym(self, name)
+        return self._seen[key]
 
     def binary(self, op: str, a, b):
         if isinstance(a, Number) and isinstance(b, Number):
             return eval(f"{_ref(a)} {op} {_ref(b)}")  # noqa: S307 - two float literals
-        return self.line(f"{_ref(a)} {op} {_ref(b)}")
+        return self.line(op, _ref(a), _ref(b))
 
     def add(self, a, b):
         if _is(a, 0.0):
@@ -147,7 +148,7 @@ class Tape:
             return getattr(SCALAR, function)(*args)
         if function == "where" and isinstance(args[0], Number):
             return args[1] if args[0] else args[2]
-        return self.line(f"{function}({', '.join(_ref(a) for a in args)})")
+        return self.line(function, *(_ref(a) for a in args))
 
 
 class _TracingMath:
@@ -166,6 +167,17 @@ def trace(function, n_inputs: int):
     return tape, list(function(inputs, _TracingMath(tape)))
 
 
+_BINARY = ("+", "-", "*", "/", "%", "<", "<=", ">", ">=")
+
+
+def _expression(op: str, operands: tuple[str, ...]) -> str:
+    if op in _BINARY:
+        return f"{operands[0]} {op} {operands[1]}"
+    if op == "neg":
+        return f"-{operands[0]}"
+    return f"{op}({', '.join(operands)})"
+
+
 class Program:
     """A traced function as Python source, compiled for vectors and for scalars."""
 
@@ -174,16 +186,16 @@ class Program:
         refs = [_ref(o) for o in outputs]
         needed = set(_NAME.findall(" ".join(refs)))
         kept = []
-        for target, expression in reversed(tape.lines):  # keep only what an output needs
+        for target, op, operands in reversed(tape.lines):  # keep only what an output needs
             if target in needed:
-                kept.append((target, expression))
-                needed.update(_NAME.findall(expression))
+                kept.append((target, op, operands))
+                needed.update(operands)
         kept.reverse()
         self.n_lines = len(kept)
         head = f"def {name}({', '.join(tape.inputs)}):"
         tail = f"    return ({', '.join(refs)},)"
-        lines = [f"    {target} = {expression}" for target, expression in kept]
-        self.source = "\n".join([head, *lines, tail]) + "\n"
+        plain = [f"    {target} = {_expression(op, operands)}" for target, op, operands in kept]
+        self.source = "\n".join([head, *plain, tail]) + "\n"
         self.scalar = self._bind(self.source, name, SCALAR)
         self.vector = self._bind("\n".join([head, *_freeing(kept, refs), tail]) + "\n", name, VECTOR)
 
@@ -194,22 +206,22 @@ class Program:
         return namespace[name]
 
 
-def _freeing(kept: list[tuple[str, str]], refs: list[str]) -> list[str]:
+def _freeing(kept, refs) -> list[str]:
     """The lines with each array deleted after its last use: a step over 10 000 vessels makes
     ~800 arrays of 80 kB, and holding them all to the end (64 MB) runs every line from main
     memory instead of cache (measured: 70 us a line against 12 us)."""
     last_use: dict[str, int] = {}
-    for i, (_, expression) in enumerate(kept):
-        for used in _NAME.findall(expression):
+    for i, (_, _, operands) in enumerate(kept):
+        for used in operands:
             last_use[used] = i
     returned = set(_NAME.findall(" ".join(refs)))
     dying: dict[int, list[str]] = {}
     for used, i in last_use.items():
-        if used not in returned:
+        if _NAME.fullmatch(used) and used not in returned:
             dying.setdefault(i, []).append(used)
     out = []
-    for i, (target, expression) in enumerate(kept):
-        out.append(f"    {target} = {expression}")
+    for i, (target, op, operands) in enumerate(kept):
+        out.append(f"    {target} = {_expression(op, operands)}")
         if i in dying:
             out.append(f"    del {', '.join(sorted(dying[i]))}")
     return out
