@@ -43,6 +43,7 @@ from services.runtime import drain, free_tcp_endpoint, zenoh_config
 
 COURSE_DEG, SPEED_MPS, RPM = 45.0, 1.5, 690.0  # a steady leg: nothing for the twin to refuse
 M_PER_DEG = 111_320.0
+DRAIN_S = 120.0  # after the publishers stop, how long the workers may take to catch up
 
 
 def _config(endpoint: str, lease_s: float, mode: str = "client") -> zenoh.Config:
@@ -55,12 +56,15 @@ def _vessels(count: int) -> list[str]:
     return [f"b{i:05d}" for i in range(count)]
 
 
-def publish(endpoint, lease_s, first, vessels, rate_hz, start_wall, duration_s, seq0, encoding, done) -> None:
+def publish(endpoint, lease_s, first, vessels, rate_hz, ready, go, duration_s, seq0, encoding, done) -> None:
     """Each vessel puts a command then a fix every 1/rate_hz s, vessel i at phase i/len of the
-    period; rate_hz 0: back to back, as fast as the process can. Reports (fixes, seconds)."""
+    period, from the wall time ``go`` brings; rate_hz 0: back to back, as fast as the process
+    can. Reports (fixes, seconds)."""
     with zenoh.open(_config(endpoint, lease_s)) as session:
         enc = zenoh.Encoding(encoding)
-        pubs = [(session.declare_publisher(vessel_key(v, "propulsion"), encoding=enc), session.declare_publisher(vessel_key(v, "gnss"), encoding=enc)) for v in vessels]
+        keys = [(zenoh.KeyExpr(vessel_key(v, "propulsion")), zenoh.KeyExpr(vessel_key(v, "gnss"))) for v in vessels]
+        ready.set()
+        start_wall = go.get()
         lat0 = [60.0 + (first + i) * 1e-3 for i in range(len(vessels))]
         dlat = SPEED_MPS * math.cos(math.radians(COURSE_DEG)) / M_PER_DEG
         dlon = [SPEED_MPS * math.sin(math.radians(COURSE_DEG)) / (M_PER_DEG * math.cos(math.radians(lat))) for lat in lat0]
@@ -77,16 +81,13 @@ def publish(endpoint, lease_s, first, vessels, rate_hz, start_wall, duration_s, 
                 time.sleep(due - now)
                 continue
             i, seq = sent % n, seq0 + sent // n
-            command, gnss = pubs[i]
-            command.put(encode(PropulsionCommand(t_s=time.time(), port_rpm_cmd=RPM, stbd_rpm_cmd=RPM, seq=seq), encoding))
+            command, gnss = keys[i]
+            session.put(command, encode(PropulsionCommand(t_s=time.time(), port_rpm_cmd=RPM, stbd_rpm_cmd=RPM, seq=seq), encoding), encoding=enc)
             t = time.time()
             age = t - start_wall
             fix = GnssFix(t_s=t, lat_deg=lat0[i] + dlat * age, lon_deg=10.0 + dlon[i] * age, sog_mps=SPEED_MPS, cog_deg=COURSE_DEG, seq=seq)
-            gnss.put(encode(fix, encoding))
+            session.put(gnss, encode(fix, encoding), encoding=enc)
             sent += 1
-        for pair in pubs:
-            for pub in pair:
-                pub.undeclare()
     done.put((sent, time.time() - start_wall))
 
 
@@ -162,6 +163,14 @@ def query_stats(session: zenoh.Session, timeout_s: float = 30.0) -> dict[str, Wo
     return out
 
 
+def stats_of(session: zenoh.Session, n: int) -> dict[str, WorkerStats]:
+    """All n workers' stats (asked again while one is too busy to answer in time)."""
+    got = _wait(lambda: (s if len(s := query_stats(session)) >= n else None), 180.0, poll_s=0.0)
+    if not got:
+        raise RuntimeError(f"fewer than {n} workers answered")
+    return got
+
+
 def _all_up(stats: dict[str, WorkerStats], n: int) -> dict[str, WorkerStats] | None:
     """The stats, once every worker answers and sees all the others."""
     return stats if len(stats) == n and all(len(x.workers) == n for x in stats.values()) else None
@@ -175,17 +184,24 @@ def _percentiles_ms(values: list[float]) -> dict:
     return {"p50": pick(0.50), "p99": pick(0.99), "max": round(1000.0 * v[-1], 2)}
 
 
-def _start_publishers(ctx, endpoint, args, names, start_wall, duration_s, rate_hz, seq0=0):
-    done = ctx.Queue()
+def _start_publishers(ctx, endpoint, args, names, duration_s, rate_hz, seq0=0, lead_s=1.0):
+    """Publishers up and ready; they start together lead_s later. Returns (procs, done, start)."""
+    done, go = ctx.Queue(), ctx.Queue()
     chunk = math.ceil(len(names) / args.publishers)
     procs = []
     for k in range(args.publishers):
         part = names[k * chunk : (k + 1) * chunk]
         if part:
-            p = ctx.Process(target=publish, args=(endpoint, args.lease, k * chunk, part, rate_hz, start_wall, duration_s, seq0, args.encoding, done))
+            ready = ctx.Event()
+            p = ctx.Process(target=publish, args=(endpoint, args.lease, k * chunk, part, rate_hz, ready, go, duration_s, seq0, args.encoding, done))
             p.start()
-            procs.append(p)
-    return procs, done
+            procs.append((p, ready))
+    for _, ready in procs:
+        ready.wait(120)
+    start_wall = time.time() + lead_s
+    for _ in procs:
+        go.put(start_wall)
+    return [p for p, _ in procs], done, start_wall
 
 
 def _join_publishers(procs, done) -> tuple[int, float]:
@@ -215,7 +231,7 @@ def measure_raw(ctx, endpoint, args, names) -> float:
         ready.wait(60)
         receivers.append(p)
     time.sleep(0.5)  # subscriptions reach the router
-    procs, pub_done = _start_publishers(ctx, endpoint, args, names, time.time() + 3.0, min(args.duration, 5.0), rate_hz=0.0)
+    procs, pub_done, _ = _start_publishers(ctx, endpoint, args, names, min(args.duration, 5.0), rate_hz=0.0)
     _join_publishers(procs, pub_done)
     time.sleep(1.0)
     stop.set()
@@ -246,22 +262,17 @@ def run(args) -> dict:
             idle = _wait(lambda: _all_up(query_stats(session), len(workers)), 60.0)
             if not idle:
                 raise RuntimeError("the workers did not come up and see each other")
-            start_wall = time.time() + 2.0
-            procs, done = _start_publishers(ctx, endpoint, args, names, start_wall, args.duration, args.rate)
+            procs, done, start_wall = _start_publishers(ctx, endpoint, args, names, args.duration, args.rate)
             time.sleep(max(0.0, start_wall - time.time()))
-            at_start = query_stats(session)
+            at_start = stats_of(session, len(workers))
             offered, seconds = _join_publishers(procs, done)
-            at_end = query_stats(session)
+            at_end = stats_of(session, len(workers))
             processed = lambda s: sum(x.fixes_processed for x in s.values())  # noqa: E731
-            last = [-1]
-
-            def settled():  # processed stops growing (or everything is in)
-                s = query_stats(session)
-                now, before = processed(s), last[0]
-                last[0] = now
-                return s if now >= offered or now == before else None
-
-            final = _wait(settled, 60.0, poll_s=1.0)
+            final, before, deadline = at_end, -1, time.monotonic() + DRAIN_S
+            while processed(final) < offered and processed(final) != before and time.monotonic() < deadline:
+                before = processed(final)  # the backlog is still being worked off
+                time.sleep(1.0)
+                final = stats_of(session, len(workers))
             span = sum(at_end[w].wall_time_s - at_start[w].wall_time_s for w in at_end) / len(at_end)
             result["offered_fixes"] = offered
             result["offered_fixes_per_s"] = round(offered / seconds, 1)
@@ -299,8 +310,7 @@ def takeover(ctx, endpoint, args, names, workers, watch, seq0) -> dict:
     """Load again, stop one worker after 1 s, and time how long its vessels go unestimated."""
     victim = sorted(workers)[0]
     window_s = args.lease + 4.0 if args.takeover == "freeze" else 5.0
-    start_wall = time.time() + 2.0
-    procs, done = _start_publishers(ctx, endpoint, args, names, start_wall, window_s + 1.0, args.rate, seq0)
+    procs, done, start_wall = _start_publishers(ctx, endpoint, args, names, window_s + 1.0, args.rate, seq0)
     time.sleep(max(0.0, start_wall + 1.0 - time.time()))
     with watch.lock:
         mine = {v for v, w in watch.worker_of.items() if w == victim}

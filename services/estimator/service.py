@@ -22,6 +22,7 @@ from services.runtime import drain
 log = logging.getLogger("propwatch.estimator")
 
 MEMBERSHIP_SETTLE_S = 0.5  # hear the other workers before claiming any vessel
+BATCH = 5000  # samples per channel per step: large enough to batch, small enough to answer queries soon
 
 
 @functools.lru_cache(maxsize=65536)
@@ -76,10 +77,10 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
             for sample in drain(faults):
                 core.ingest_fault(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
             now = time.time()
-            for sample in drain(commands):
+            for sample in drain(commands, BATCH):
                 busy = True
                 core.ingest_command(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
-            for sample in drain(gnss):
+            for sample in drain(gnss, BATCH):
                 busy = True
                 core.ingest_fix(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
             for vessel, message in core.step(time.time()):
