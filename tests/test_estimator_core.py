@@ -153,3 +153,14 @@ def test_a_vessel_without_a_hull_file_is_learned_online_then_judged():
     assert before and all(abs(f.port_loss) < 0.08 and abs(f.stbd_loss) < 0.08 for f in before)
     assert after and all(abs(f.port_loss - 0.3) < 0.06 for f in after)
     assert core.health_message("v1", 0.0).hull == "learned"
+
+
+@pytest.mark.parametrize(("health_period_s", "expected_health"), [(None, range(9, 13)), (0.2, range(40, 51))])
+def test_estimates_per_fix_bring_health_once_a_vessel_second_unless_asked(health_period_s, expected_health):
+    core = EstimatorCore("a", publish_period_s=0.0, health_period_s=health_period_s)
+    kinds = collections.Counter()
+    for k in range(50):  # 10 vessel seconds at 5 Hz
+        put_fix(core, "v1", 0.2 * k)
+        kinds.update(type(message).__name__ for _, message in core.step(0.2 * k))
+    assert kinds["FaultEstimate"] == 50  # one per fix
+    assert kinds["VesselHealth"] in expected_health  # 0.2 s: not every fix (t + 0.2 rounds past the next fix now and then)
