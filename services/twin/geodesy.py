@@ -13,6 +13,7 @@ import pymap3d
 
 WGS84_A_M = 6378137.0
 WGS84_E2 = 6.69437999014e-3  # first eccentricity squared
+WGS84 = pymap3d.Ellipsoid.from_name("wgs84")  # pymap3d's default, built once (it is rebuilt per call otherwise)
 
 
 def meridian_radius_m(lat0_deg: float) -> float:
@@ -52,7 +53,7 @@ class NedOrigin:
         """Geodetic (at the origin's height) -> (north_m, east_m). Scalars or arrays."""
         if self.flat_earth:
             return self._flat_to_ne(lat_deg, lon_deg)
-        n, e, _ = pymap3d.geodetic2ned(lat_deg, lon_deg, self.h0_m, self.lat0_deg, self.lon0_deg, self.h0_m)
+        n, e, _ = pymap3d.geodetic2ned(lat_deg, lon_deg, self.h0_m, self.lat0_deg, self.lon0_deg, self.h0_m, ell=WGS84)
         return n, e
 
     def to_geodetic(self, north_m, east_m):
@@ -64,7 +65,7 @@ class NedOrigin:
         # the ellipsoid again. Moving along that axis keeps (N, E) exact; h changes ~1:1 with d.
         d = (np.square(north_m) + np.square(east_m)) / (2.0 * WGS84_A_M)
         for _ in range(4):
-            lat, lon, h = pymap3d.ned2geodetic(north_m, east_m, d, self.lat0_deg, self.lon0_deg, self.h0_m)
+            lat, lon, h = pymap3d.ned2geodetic(north_m, east_m, d, self.lat0_deg, self.lon0_deg, self.h0_m, ell=WGS84)
             d = d + (h - self.h0_m)
         return lat, lon
 
