@@ -6,7 +6,7 @@ names carry their unit. Times are UTC seconds since the epoch from the vessel's 
 (``t_s``), except where a name says wall time.
 """
 
-from typing import Literal
+from typing import Annotated, Literal
 
 import msgspec
 
@@ -17,6 +17,11 @@ AlertLevel = Literal["warning", "critical"]
 AlertState = Literal["pending", "firing", "resolved", "stale"]
 EstimatorStatus = Literal["warming_up", "ok", "no_excitation", "reset"]
 HullSource = Literal["book", "file", "learning", "learned"]
+# Integers a vessel sends are bounded: JSON carries any integer, and one past 64 bits that a
+# vessel sent (or a lost_by_seq summed from its seq gaps) would make the estimator's MessagePack
+# encoder raise while publishing. 2^32 fixes is 27 years at 5 Hz.
+Sats = Annotated[int, msgspec.Meta(ge=0, le=255)]
+Seq = Annotated[int, msgspec.Meta(ge=0, le=2**32 - 1)]
 
 
 class GnssFix(msgspec.Struct, frozen=True, kw_only=True):
@@ -29,9 +34,9 @@ class GnssFix(msgspec.Struct, frozen=True, kw_only=True):
     cog_deg: float
     fix: FixKind | None = None
     hdop: float | None = None
-    sats: int | None = None
+    sats: Sats | None = None
     heading_deg: float | None = None
-    seq: int | None = None  # per vessel, counts up by one: gaps are lost fixes
+    seq: Seq | None = None  # per vessel, counts up by one: gaps are lost fixes
 
 
 class PropulsionCommand(msgspec.Struct, frozen=True, kw_only=True):
@@ -40,7 +45,7 @@ class PropulsionCommand(msgspec.Struct, frozen=True, kw_only=True):
     t_s: float
     port_rpm_cmd: float
     stbd_rpm_cmd: float
-    seq: int | None = None
+    seq: Seq | None = None
 
 
 class FaultEstimate(msgspec.Struct, frozen=True, kw_only=True):

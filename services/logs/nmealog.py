@@ -409,7 +409,7 @@ def _zda(msg) -> _Obs:
             if not all(isinstance(f, int) for f in fields) or not 1980 <= fields[0] <= 2100:
                 raise ValueError
             o.date, o.date_rank = datetime.date(*fields), 2
-        except ValueError:
+        except (ValueError, OverflowError):  # a day or month beyond a C long overflows, not a ValueError
             raise _Refused(BAD_DATE) from None
     return o
 
