@@ -1,5 +1,11 @@
 """The alert journal: every transition appended to SQLite (WAL, synchronous FULL) before it is
-published, so a restarted aggregator knows what is active and raises nothing twice."""
+published, so a restarted aggregator knows what is active and raises nothing twice.
+
+The outbox holds the transitions journaled and not yet published: a crash between the two, or
+a transition made while no router was reachable (a put then reaches nobody), is published
+from it later, by the restarted or reconnected aggregator. A crash after the put and before
+the outbox is emptied sends that transition once more, unchanged (same alert_id, state, t_s):
+at least once, never lost."""
 
 import sqlite3
 
@@ -23,6 +29,7 @@ CREATE TABLE IF NOT EXISTS transitions (
 );
 CREATE INDEX IF NOT EXISTS transitions_by_alert ON transitions (alert_id, id);
 CREATE INDEX IF NOT EXISTS transitions_by_time ON transitions (wall_s);
+CREATE TABLE IF NOT EXISTS outbox (id INTEGER PRIMARY KEY REFERENCES transitions (id));
 """
 
 
@@ -35,10 +42,22 @@ class Journal:
         self._db.executescript(_SCHEMA)
 
     def append(self, alert: Alert, wall_s: float) -> None:
-        self._db.execute(
-            "INSERT INTO transitions (wall_s, alert_id, vessel, kind, side, level, state, t_s, payload) VALUES (?,?,?,?,?,?,?,?,?)",
-            (wall_s, alert.alert_id, alert.vessel, alert.kind, alert.side, alert.level, alert.state, alert.t_s, encode(alert, JSON)),
-        )
+        with self._db:  # the transition and its outbox entry in one transaction
+            self._db.execute("BEGIN")
+            row = self._db.execute(
+                "INSERT INTO transitions (wall_s, alert_id, vessel, kind, side, level, state, t_s, payload) VALUES (?,?,?,?,?,?,?,?,?)",
+                (wall_s, alert.alert_id, alert.vessel, alert.kind, alert.side, alert.level, alert.state, alert.t_s, encode(alert, JSON)),
+            )
+            self._db.execute("INSERT INTO outbox (id) VALUES (?)", (row.lastrowid,))
+
+    def unpublished(self) -> list[Alert]:
+        """The outbox, in journal order."""
+        rows = self._db.execute("SELECT payload FROM transitions WHERE id IN (SELECT id FROM outbox) ORDER BY id")
+        return [decode(row[0], JSON, Alert) for row in rows]
+
+    def published(self, alerts: int) -> None:
+        """The first ``alerts`` of the outbox are out."""
+        self._db.execute("DELETE FROM outbox WHERE id IN (SELECT id FROM outbox ORDER BY id LIMIT ?)", (alerts,))
 
     def active(self) -> list[Alert]:
         """The latest transition of every alert that is still pending, firing or stale."""

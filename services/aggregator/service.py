@@ -1,5 +1,9 @@
 """The aggregator's Zenoh shell: estimates, health, fix arrivals and vessel liveliness in;
-alert transitions out on fleet/<v>/alert (after the journal has them); fleet/status answered."""
+alert transitions out on fleet/<v>/alert (after the journal has them); fleet/status answered.
+
+Transitions go out from the journal's outbox, and only while a router or peer is connected: a
+put made during a cut reaches nobody (DESIGN 6), so what a cut causes is published when the
+link is back, and what a crash left unpublished is published by the restarted aggregator."""
 
 import collections
 import logging
@@ -28,11 +32,19 @@ def run_aggregator(session: zenoh.Session, core: AggregatorCore, stop, poll_s: f
     refused = collections.Counter()
     burst = BurstLog(log)
     log.info("aggregator up; %d active alerts from %s", len(core.active), core.journal.path)
+    outbox = True  # whatever a crash left in it goes out first
 
     def publish(alerts):
-        for alert in alerts:
+        nonlocal outbox
+        outbox = outbox or bool(alerts)
+        if not outbox or not (session.info.routers_zid() or session.info.peers_zid()):
+            return
+        sent = core.journal.unpublished()
+        for alert in sent:
             session.put(vessel_key(alert.vessel, "alert"), encode(alert, encoding), encoding=zenoh.Encoding(encoding))
             log.info("alert %s %s (value %.3f)", alert.alert_id, alert.state, alert.value)
+        core.journal.published(len(sent))
+        outbox = False
 
     def vessel_of(key):
         try:
