@@ -17,6 +17,10 @@ import tomllib
 import zenoh
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+# Zenoh's own retry backs off to 4 s: after a router restart a service came back up to ~4.5 s
+# later (measured, tests/test_reliability_processes.py); retrying every second at most brings it
+# back within about a second, well inside issue 8's 5 s.
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 def zenoh_config(path: str | None = None, connect: list[str] | None = None, listen: list[str] | None = None, mode: str = "client") -> zenoh.Config:
@@ -25,9 +29,9 @@ def zenoh_config(path: str | None = None, connect: list[str] | None = None, list
         return zenoh.Config.from_file(path)
     config = {"mode": mode, "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
     if connect is not None:
-        config["connect"] = {"endpoints": connect}
+        config["connect"] = {"endpoints": connect, "retry": RECONNECT}
     elif mode == "client":
-        config["connect"] = {"endpoints": [DEFAULT_ROUTER]}
+        config["connect"] = {"endpoints": [DEFAULT_ROUTER], "retry": RECONNECT}
     if listen:
         config["listen"] = {"endpoints": listen}
     return zenoh.Config.from_json5(json.dumps(config))

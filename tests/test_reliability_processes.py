@@ -183,7 +183,7 @@ def test_a_router_restart_mid_stream_every_service_reconnects_within_5_s(world, 
 
     router.kill()  # mid-stream: every session loses its link at once
     killed = time.monotonic()
-    time.sleep(1.0)
+    time.sleep(3.0)  # a router restart and then some: Zenoh's own retry would back off to 4 s by now
     router.start()
     up = time.monotonic()
 
