@@ -28,7 +28,7 @@ from services.estimator.service import run_estimator
 from services.tracer.service import recording, run_tracer
 from services.runtime import load_settings, setup_logging, stop_on_signals, zenoh_config
 from services.twin.alerting import default_rules
-from services.vessel.agent import run_vessel
+from services.vessel.agent import BUFFER, run_vessel
 from services.vessel.sources import is_live, open_source
 
 
@@ -50,6 +50,7 @@ def add_parsers(sub) -> None:
     ves.add_argument("--source", required=True, help="sim:, csv:PATH, nmea:PATH, nmea-tcp:HOST:PORT (a receiver or gpsd's raw NMEA port) or nmea-udp:[HOST:]PORT")
     ves.add_argument("--speed", type=float, default=1.0, help="replay speed, x real time (0 = as fast as possible)")
     ves.add_argument("--encoding", choices=(JSON, MSGPACK), default=JSON)
+    ves.add_argument("--buffer", type=int, default=BUFFER, help=f"messages per key kept for the shore to recover after a link cut; when full the oldest go (default {BUFFER})")
     offline.add_sim_options(ves)
     ves.set_defaults(run=run_vessel_cmd)
 
@@ -105,7 +106,7 @@ def run_vessel_cmd(args) -> int:
     # a live receiver is published as it comes: pacing by its clock would lag when it runs ahead
     speed = 0.0 if is_live(args.source) else args.speed
     with _session(args) as session:
-        run_vessel(session, args.id, messages, stop, speed=speed, encoding=args.encoding)
+        run_vessel(session, args.id, messages, stop, speed=speed, encoding=args.encoding, buffer=args.buffer)
     return 0
 
 

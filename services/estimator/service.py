@@ -3,6 +3,10 @@
 Samples are received with FifoChannel handlers and worked off in this loop, never inside a
 Zenoh callback (a slow callback stalls every subscriber of its session, DESIGN 6). The
 queryable propwatch/workers/<id> answers with the worker's WorkerStats.
+
+Fixes and commands come through zenoh-ext advanced subscribers: after a link cut they fetch
+what the vessel sent meanwhile from its agent's cache (services/vessel/agent.py says why), and
+deliver each vessel's messages in order.
 """
 
 import functools
@@ -12,6 +16,7 @@ import resource
 import time
 
 import zenoh
+import zenoh.ext
 
 from schemas.codec import JSON, encode
 from schemas.keys import WORKERS, BadKey, all_vessels, parse_worker_key, vessel_key, worker_key
@@ -46,8 +51,9 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
     if not keys.startswith("fleet/") or keys.count("/") != 1:
         raise ValueError(f"--keys must be a key expression for fleet/<vessel>, e.g. fleet/*, got {keys!r}")
     fifo = zenoh.handlers.FifoChannel
-    gnss = session.declare_subscriber(f"{keys}/gnss", fifo(200000))
-    commands = session.declare_subscriber(f"{keys}/propulsion", fifo(200000))
+    recovery = zenoh.ext.RecoveryConfig(heartbeat=True)  # a gap shows in the next sample or heartbeat
+    gnss = zenoh.ext.declare_advanced_subscriber(session, f"{keys}/gnss", fifo(200000), recovery=recovery)
+    commands = zenoh.ext.declare_advanced_subscriber(session, f"{keys}/propulsion", fifo(200000), recovery=recovery)
     faults = session.declare_subscriber(all_vessels("fault"), fifo(50000))
     members = session.liveliness().declare_subscriber(f"{WORKERS}/*", fifo(1000), history=True)
     token = session.liveliness().declare_token(worker_key(core.worker))

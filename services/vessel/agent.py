@@ -2,12 +2,23 @@
 
 It declares the liveliness token fleet/<v>/alive for as long as it runs; the receiver time
 stays in the payload (peers and clients do not timestamp samples, DESIGN 6).
+
+A 4G link drops and freezes. Puts sent into a frozen link are gone, and the agent cannot tell:
+its session looks connected until the lease expires (DESIGN 6). So the publishers are zenoh-ext
+advanced publishers: each keeps its last ``buffer`` messages in a cache (bounded; when full the
+oldest go), numbers them, and sends a sporadic heartbeat of the last number; the estimator's
+advanced subscribers see a gap in the numbers (or the heartbeat) once the link is back and fetch
+the missing messages from this cache, in order. A buffer of our own could only resend what it
+knew was lost, which needs acknowledgements from the shore (a protocol and ACL of our own);
+with the cache the shore asks for exactly what it missed. What fell out of a full cache is
+counted on the shore as the vessel's ``lost_by_seq`` (the GnssFix seq gap).
 """
 
 import logging
 import time
 
 import zenoh
+import zenoh.ext
 
 from schemas.codec import JSON, encode
 from schemas.keys import check_vessel_id, vessel_key
@@ -15,15 +26,28 @@ from schemas.messages import GnssFix
 
 log = logging.getLogger("propwatch.vessel")
 
+BUFFER = 3000  # messages kept per key for recovery: 10 minutes of 5 Hz fixes, ~0.6 MB
+HEARTBEAT_S = 1.0  # at most one heartbeat a second, only after new messages
 
-def run_vessel(session: zenoh.Session, vessel: str, messages, stop, speed: float = 1.0, encoding: str = JSON, linger: bool = False) -> int:
+
+def _publisher(session: zenoh.Session, key: str, encoding: str, buffer: int):
+    return zenoh.ext.declare_advanced_publisher(
+        session, key, encoding=zenoh.Encoding(encoding), cache=zenoh.ext.CacheConfig(max_samples=buffer),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=HEARTBEAT_S))  # fmt: skip
+
+
+def run_vessel(session: zenoh.Session, vessel: str, messages, stop, speed: float = 1.0, encoding: str = JSON, linger: bool = False,
+               buffer: int = BUFFER) -> int:
     """Publish until the source ends or ``stop`` is set; speed 0 = as fast as possible. With
     ``linger`` the vessel stays alive (its token declared) after its last message, until stop.
-    Returns the number of fixes sent."""
+    ``buffer``: messages per key kept for the shore to recover after a cut. Returns the number
+    of fixes sent."""
     check_vessel_id(vessel)
+    if buffer < 1:
+        raise ValueError(f"buffer must be at least 1 message, got {buffer}")
     token = session.liveliness().declare_token(vessel_key(vessel, "alive"))
-    gnss = session.declare_publisher(vessel_key(vessel, "gnss"), encoding=zenoh.Encoding(encoding))
-    propulsion = session.declare_publisher(vessel_key(vessel, "propulsion"), encoding=zenoh.Encoding(encoding))
+    gnss = _publisher(session, vessel_key(vessel, "gnss"), encoding, buffer)
+    propulsion = _publisher(session, vessel_key(vessel, "propulsion"), encoding, buffer)
     sent, t0, wall0 = 0, None, time.monotonic()
     try:
         for t_s, message in messages:
