@@ -256,15 +256,17 @@ def test_kill_9_of_the_aggregator_at_random_points_journals_every_transition_onc
 
     aggregator = start("aggregator-0", *args)
     assert wait_for(lambda: query(watch, "fleet/status", FleetStatus), 30.0, 0.2)
-    pids = {aggregator.process.pid}
+    pids, down = {aggregator.process.pid}, []
     for i, est in enumerate(drive):
         send(est)
         if i in kills:
             time.sleep(kills[i])
             aggregator.kill9()
+            killed = time.monotonic()
             aggregator = start(f"aggregator-{len(pids)}", *args)
             pids.add(aggregator.process.pid)
             assert wait_for(lambda: query(watch, "fleet/status", FleetStatus), 30.0, 0.2)
+            down.append(time.monotonic() - killed)
             send(est)  # it may or may not have been judged before the kill: judging it twice is harmless
         assert wait_for(lambda: judged(est), 10.0), f"estimate {i} not judged"
     wait_for(lambda: len(alerts.poll()) >= len(expected), 2.0)
@@ -273,7 +275,8 @@ def test_kill_9_of_the_aggregator_at_random_points_journals_every_transition_onc
     redelivered = [b for a, b in zip(published, published[1:]) if a == b]  # a crash after the put: sent again, unchanged
     once = [a for a, b in zip(published, [None] + published) if a != b]
     print(f"\n{len(pids) - 1} kills -9 at estimates {sorted(kills)}; {len(rows)} transitions journaled, "
-          f"{len(published)} published ({len(redelivered)} sent again unchanged after a crash)")
+          f"{len(published)} published ({len(redelivered)} sent again unchanged after a crash); "
+          f"a restarted aggregator answered after {min(down):.1f}-{max(down):.1f} s")
     assert len(pids) == 7  # six kills, six restarts
     assert [(a.alert_id, a.state) for a in rows] == expected  # none lost, none twice
     assert once == rows  # every journaled transition was published, and only those
@@ -284,13 +287,33 @@ def test_kill_9_of_the_aggregator_at_random_points_journals_every_transition_onc
     db.close()
 
 
+def short_lease_config(tmp_path, endpoint, lease_s) -> Path:
+    """The estimators' Zenoh config: the lease is the deployment's choice, in its config file."""
+    config = tmp_path / "estimator.json5"
+    config.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
+                                  "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                                  "transport": {"link": {"tx": {"lease": int(lease_s * 1000), "keep_alive": 4}}}}))  # fmt: skip
+    return config
+
+
+def taken_over(faults, since, moved, survivor, last) -> dict:
+    """Each moved vessel's wall seconds from ``since`` to the survivor's first estimate of it,
+    which must be a warm start: a new twin (few fixes) at the last published loss."""
+    first = {}
+    for v in moved:
+        def mine():
+            return next(((at, f) for at, f in faults.poll() if at >= since and f.vessel == v and f.worker == survivor), None)
+        assert wait_for(mine, 15.0), f"{v} was not taken over"
+        first[v] = mine()
+    for v, (_, f) in first.items():
+        assert f.fixes < 20 and abs(f.port_loss - last[v].port_loss) < 0.1, (f, last[v])
+    return {v: at - since for v, (at, _) in first.items()}
+
+
 def test_kill_9_of_one_of_two_estimators_moves_its_vessels_within_the_lease_and_the_alert_holds(world, tmp_path):
     router, watch, start = world
     ep, journal, lease_s = router.endpoint, tmp_path / "alerts.sqlite", 2.0
-    config = tmp_path / "estimator.json5"  # the short lease is the deployment's choice, in its Zenoh config
-    config.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [ep]},
-                                  "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-                                  "transport": {"link": {"tx": {"lease": int(lease_s * 1000), "keep_alive": 4}}}}))  # fmt: skip
+    config = short_lease_config(tmp_path, ep, lease_s)
     workers = ("est-a", "est-b")
     names = [f"otter-{i}" for i in range(1, 4)]
     owners = {v: owner(v, workers) for v in names}
@@ -306,24 +329,15 @@ def test_kill_9_of_one_of_two_estimators_moves_its_vessels_within_the_lease_and_
     assert wait_for(lambda: all(raised([a for _, a in alerts.poll()], v) for v in names), 60.0)
     assert {f.vessel: f.worker for _, f in faults.poll()} == owners  # the victim judged its share
     last = {v: [f for _, f in faults.poll() if f.vessel == v][-1] for v in moved}
+    assert all(f.port_loss > 0.2 for f in last.values())  # what a cold start (0) would lose
+    survivor = next(w for w in workers if w != victim)
 
     estimators[victim].kill9()
     killed = time.monotonic()
-    survivor = next(w for w in workers if w != victim)
-
-    def taken_over(v):
-        return next(((at, f) for at, f in faults.poll() if at >= killed and f.vessel == v and f.worker == survivor), None)
-
-    first = {}
-    for v in moved:
-        assert wait_for(lambda: taken_over(v), 10.0), f"{v} was not taken over"
-        first[v] = taken_over(v)
-    failover = {v: at - killed for v, (at, _) in first.items()}
+    failover = taken_over(faults, killed, moved, survivor, last)
     print(f"\nlease {lease_s:.1f} s; vessels of {victim} on {survivor} after the kill -9 (s): "
           + ", ".join(f"{v} {t:.2f}" for v, t in failover.items()))
     assert all(t < lease_s + 1.0 for t in failover.values()), failover
-    for v, (_, f) in first.items():  # warm start: a new twin, from the last published estimate
-        assert f.fixes < 20 and abs(f.port_loss - last[v].port_loss) < 0.1 and last[v].port_loss > 0.2, (f, last[v])
 
     time.sleep(3.0)  # 30 vessel seconds, well past for_s + clear_s: a resolution or a second raise would show
     after = [f for at, f in faults.poll() if at >= killed and f.vessel in moved]
@@ -378,3 +392,31 @@ def test_sigterm_under_load_every_service_exits_cleanly_within_5_s(world, tmp_pa
     db.close()
     rows = journal_rows(journal)
     assert [a for _, a in alerts.poll()] == rows and len(rows) >= 6
+
+
+def test_a_frozen_estimator_hands_its_vessels_over_at_the_lease(world, tmp_path):
+    """A frozen process keeps its TCP link open: only the lease (from the Zenoh config) ends it."""
+    router, watch, start = world
+    ep, lease_s, workers = router.endpoint, 2.0, ("est-a", "est-b")
+    config = short_lease_config(tmp_path, ep, lease_s)
+    names = ["otter-1", "otter-2"]
+    owners = {v: owner(v, workers) for v in names}
+    assert set(owners.values()) == set(workers)
+    estimators = {w: start(w, "estimator", "--zenoh-config", config, "--id", w) for w in workers}
+    faults = Tap(watch, all_vessels("fault"), FaultEstimate)
+    assert wait_for(lambda: workers_see(watch, workers), 30.0, 0.2)
+    for v in names:
+        sim_vessel(start, ep, v, "port:0.3@10")
+    assert wait_for(lambda: {f.vessel: f.worker for _, f in faults.poll() if f.port_loss > 0.2} == owners, 60.0)
+    victim, survivor = owners["otter-1"], owners["otter-2"]
+    last = {"otter-1": [f for _, f in faults.poll() if f.vessel == "otter-1"][-1]}
+    estimators[victim].process.send_signal(signal.SIGSTOP)
+    frozen = time.monotonic()
+    try:
+        failover = taken_over(faults, frozen, ["otter-1"], survivor, last)
+        print(f"\nlease {lease_s:.1f} s; otter-1 on {survivor} after {victim} froze: {failover['otter-1']:.2f} s")
+        # the lease, not a dropped link, moved it: nothing for a good part of the lease, then within lease + 1 s
+        assert lease_s / 2 < failover["otter-1"] < lease_s + 1.0, failover
+        assert not [f for at, f in faults.poll() if at > frozen + 0.2 and f.worker == victim]
+    finally:
+        estimators[victim].kill9()

@@ -55,9 +55,9 @@ class Journal:
         rows = self._db.execute("SELECT payload FROM transitions WHERE id IN (SELECT id FROM outbox) ORDER BY id")
         return [decode(row[0], JSON, Alert) for row in rows]
 
-    def published(self, alerts: int) -> None:
-        """The first ``alerts`` of the outbox are out."""
-        self._db.execute("DELETE FROM outbox WHERE id IN (SELECT id FROM outbox ORDER BY id LIMIT ?)", (alerts,))
+    def published(self, n: int) -> None:
+        """The first ``n`` of the outbox are out."""
+        self._db.execute("DELETE FROM outbox WHERE id IN (SELECT id FROM outbox ORDER BY id LIMIT ?)", (n,))
 
     def active(self) -> list[Alert]:
         """The latest transition of every alert that is still pending, firing or stale."""
