@@ -19,7 +19,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from schemas.codec import ENCODINGS, JSON, MSGPACK, DecodeError, decode, encode, finite_fields
@@ -386,6 +386,12 @@ def sentences(draw) -> bytes:
 LIVE = {"date_wait_s": DATE_WAIT_S, "bounded": True}  # NmeaStream as the nmea-tcp/nmea-udp sources run it
 
 
+def host_clock():
+    """A host clock for a live stream (the sources give it time.monotonic): 50 ms a call."""
+    ticks = iter(range(10**9))
+    return lambda: 0.05 * next(ticks)
+
+
 def stream_of_lines(lines, **options):
     """(fixes, report) of an NmeaStream fed these lines, then flushed: read_nmea's reading
     (unbounded, waiting for a date as long as it takes), or with LIVE the live sources'."""
@@ -396,8 +402,9 @@ def stream_of_lines(lines, **options):
 
 @FUZZ
 @given(lines=st.lists(sentences(), max_size=30), live=st.booleans())
+@example(lines=[checksummed("GPZDA,120000.00," + "9" * 30 + ",1,1980,0,0")], live=False)  # raised OverflowError once
 def test_nmea_sentences_with_adversarial_fields_never_raise_and_are_counted(lines, live):
-    fixes, report = stream_of_lines(lines, **(LIVE if live else {}))
+    fixes, report = stream_of_lines(lines, **(LIVE | {"clock": host_clock()} if live else {}))
     assert_log_sane(fixes, report)
     assert report.records == len(lines)  # one sentence per line, each one record
 
@@ -477,11 +484,16 @@ def test_real_logs_damaged_read_every_good_sentence_and_count_the_rest(name, dat
     assert_log_sane(fixes, report)
     refused = sum(report.rejected.values()) + sum(report.ignored.values())
     assert refused >= sum(intact_report.rejected.values()) + sum(intact_report.ignored.values()) + inserted
-    # the same bytes read as lines (read_nmea's way) say exactly the same
+    # the same bytes read as lines (read_nmea's way), or as datagrams of whole lines (nmea-udp's),
+    # say exactly the same
     by_lines, by_lines_report = stream_of_lines(raw.splitlines())
     assert by_lines == fixes and by_lines_report == report
+    kept, per_datagram = raw.splitlines(keepends=True), cuts[0] % 9 + 1
+    datagrams = [b"".join(kept[i : i + per_datagram]) for i in range(0, len(kept), per_datagram)]
+    stream = NmeaStream(date_wait_s=None, bounded=False)
+    assert [f for d in datagrams for f in stream.feed_datagram(d)] + stream.flush() == fixes
     # the live reader (bounded, holding fixes for a date at most DATE_WAIT_S) survives them too
-    assert_log_sane(*stream_of_lines(raw.splitlines(), **LIVE))
+    assert_log_sane(*stream_of_lines(raw.splitlines(), **LIVE, clock=host_clock()))
     # and a worker takes every fix the reader gives, from either encoding (the nmea: sources' path)
     if fixes:
         core, end_s = EstimatorCore("w"), fixes[-1].t_s
