@@ -23,7 +23,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from schemas.codec import ENCODINGS, JSON, MSGPACK, DecodeError, decode, encode, finite_fields
-from schemas.messages import GnssFix, PropulsionCommand, VesselHealth
+from schemas.messages import GnssFix, PropulsionCommand
 from services.estimator.core import EstimatorCore
 from services.logs import NmeaStream, NoUsableFix
 from services.logs.csvlog import read_csv
@@ -577,10 +577,6 @@ NOT_A_REFUSAL = {"clock_restart"}  # counted beside the refusals, but the fix it
 COMMAND_REFUSALS = {"bad_command", "command_out_of_range", "command_time_ahead"}
 
 
-def health(core: EstimatorCore, wall_s: float) -> dict[str, VesselHealth]:
-    return {vessel: core.health_message(vessel, wall_s) for vessel in core.vessels}
-
-
 @SEQUENCES
 @given(samples=gnss_samples(), with_commands=st.booleans(), step_every=st.integers(1, 7))
 def test_core_takes_or_counts_every_fix(samples, with_commands, step_every):
@@ -605,7 +601,7 @@ def test_core_takes_or_counts_every_fix(samples, with_commands, step_every):
         assert_on_the_wire(message)
 
     assert sum(core.bad_keys.values()) == bad_keys
-    reports = health(core, wall)
+    reports = {vessel: core.health_message(vessel, wall) for vessel in core.vessels}
     assert set(reports) == set(sent)
     for vessel, report in reports.items():
         assert_on_the_wire(report)
