@@ -203,15 +203,16 @@ def test_a_router_restart_mid_stream_every_service_reconnects_within_5_s(world, 
     assert all(t < 5.0 for t in back.values()), back
 
     time.sleep(3.0)  # 30 more vessel seconds: what a link problem would wrongly raise, it would by now
-    got = [a for _, a in alerts.poll()]
     rows = journal_rows(journal)
-    assert raised(rows, "healthy") == set() and not [a for a in rows if a.vessel == "healthy" and a.kind in LOSS_KINDS]
-    assert len(raised(rows, "faulty")) == 1 and not [a for a in rows if a.vessel == "faulty" and a.kind in LOSS_KINDS and a.state == "resolved"]
-    assert [a.alert_id for a in fleet(watch)["faulty"].alerts if a.state == "firing"] == ["faulty/propeller_loss/port/warning"]
-    assert [(a.alert_id, a.state) for a in got] == [(a.alert_id, a.state) for a in rows]  # all published were journaled
-    link = [a for a in rows if a.kind == "link_lost"]
     print(f"transitions journaled: {len(rows)} ({', '.join(f'{a.alert_id} {a.state}' for a in rows)})")
-    assert not link or link[-1].state == "resolved"  # a link alert the cut caused is over
+    # the shore's own cut blamed no vessel: no link alert, nothing suspended, nothing raised again
+    aid = "faulty/propeller_loss/port/warning"
+    assert [(a.alert_id, a.state) for a in rows] == [(aid, "pending"), (aid, "firing")]
+    assert [(a.alert_id, a.state) for a in fleet(watch)["faulty"].alerts] == [(aid, "firing")]
+    # positive control: a vessel that really goes (kill -9, its token vanishes) is still seen going
+    vessels["healthy"].kill9()
+    assert wait_for(lambda: [(a.alert_id, a.state) for _, a in alerts.poll()][-1:] == [("healthy/link_lost/-/warning", "stale")], 10.0)
+    assert [(a.alert_id, a.state) for _, a in alerts.poll()] == [(a.alert_id, a.state) for a in journal_rows(journal)]
 
 
 def estimate(vessel: str, t_s: float, port: float) -> FaultEstimate:

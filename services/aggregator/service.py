@@ -34,10 +34,13 @@ def run_aggregator(session: zenoh.Session, core: AggregatorCore, stop, poll_s: f
     log.info("aggregator up; %d active alerts from %s", len(core.active), core.journal.path)
     outbox = True  # whatever a crash left in it goes out first
 
+    def connected():
+        return bool(session.info.routers_zid() or session.info.peers_zid())
+
     def publish(alerts):
         nonlocal outbox
         outbox = outbox or bool(alerts)
-        if not outbox or not (session.info.routers_zid() or session.info.peers_zid()):
+        if not outbox or not connected():
             return
         sent = core.journal.unpublished()
         for alert in sent:
@@ -64,8 +67,11 @@ def run_aggregator(session: zenoh.Session, core: AggregatorCore, stop, poll_s: f
                     publish(core.on_fix_arrival(vessel, now))
             for sample in drain(alive):
                 vessel = vessel_of(sample.key_expr)
-                if vessel:
-                    publish(core.on_alive(vessel, sample.kind == zenoh.SampleKind.PUT, now))
+                gone = sample.kind != zenoh.SampleKind.PUT
+                # our own link dropped (a router restart takes every token away at once), not the
+                # vessel's: a vessel that is really gone goes stale without fixes, after stale_s
+                if vessel and not (gone and not connected()):
+                    publish(core.on_alive(vessel, not gone, now))
             for channel, kind, handler in ((faults, FaultEstimate, core.on_fault), (health, VesselHealth, core.on_health)):
                 for sample in drain(channel):
                     vessel = vessel_of(sample.key_expr)
