@@ -647,20 +647,15 @@ def test_twin_feed_raises_only_fix_rejected_and_counts_every_one(data, model):
     assert refused == sum(twin.rejections.values()) - sum(twin.rejections[r] for r in NOT_A_REFUSAL)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=ZeroDivisionError,
-    reason="services/twin/inputs.py backward_difference_2 divides by d1**2, which underflows to 0 for a gap "
-    "below ~1e-154 s (reachable near t_s = 0, i.e. relative time): Twin.feed raises ZeroDivisionError, not "
-    "FixRejected (the estimator's Fleet counts it as internal_error)",
-)
 def test_twin_refuses_a_subnormal_gap_rather_than_raise():
+    # found by this file: the inputs' backward difference divides by the gap squared, which
+    # underflowed to 0 (ZeroDivisionError) for gaps near 1e-154 s; such a fix is one instant
     twin = Twin()
-    for t_s in (0.0, TINY, 2 * TINY):
-        try:
+    twin.feed(0.0, 63.43, 10.40, 1.5, 0.0)
+    for t_s in (TINY, 2 * TINY):
+        with pytest.raises(FixRejected, match="repeated_timestamp"):
             twin.feed(t_s, 63.43, 10.40, 1.5, 0.0)
-        except FixRejected:
-            pass  # refusing such a fix is fine; any other exception is not
+    assert twin.rejections["repeated_timestamp"] == 2
 
 
 EDGE_REFUSALS = DECODE_REASONS | {"non_finite", "future_timestamp"}  # the core's own, before any twin

@@ -27,6 +27,9 @@ MAX_SOG_MPS = 30.0
 MAX_RPM = 3000.0  # a command beyond this is garbage, not a fast motor (the Otter saturates ~993)
 CLOCK_RESTART_AFTER = 25  # fixes in a row older than the last: the clock moved back, start over
 MAX_COMMAND_LEAD_S = 60.0  # a command dated further ahead of the newest fix is garbage
+# No receiver resolves time finer than this; closer fixes are one instant (and a gap near 1e-154
+# s would underflow the inputs' backward difference, which divides by the gap squared).
+MIN_FIX_GAP_S = 1e-6
 
 # Tuning at GNSS rates (DESIGN 3.3b): R from receiver noise (1 m, 0.05 m/s, 1 deg), Q small,
 # lambda 0.985, no online adaptation (it lets R grow without bound). A direction counts as
@@ -283,8 +286,8 @@ class Twin:
             if len(inputs) != len(self.model.input_names) or not _all_finite(inputs):
                 raise FixRejected("bad_inputs", f"need finite {self.model.input_names}, got {inputs}")
         if self._t_last is not None:
-            if t_s == self._t_last:
-                raise FixRejected("repeated_timestamp", f"t_s {t_s} repeats the last fix")
+            if 0.0 <= t_s - self._t_last < MIN_FIX_GAP_S:
+                raise FixRejected("repeated_timestamp", f"t_s {t_s} repeats the last fix {self._t_last}")
             if t_s < self._t_last:
                 self._behind += 1
                 if self._behind < CLOCK_RESTART_AFTER:
