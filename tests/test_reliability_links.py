@@ -263,15 +263,21 @@ def test_a_64_kB_per_s_link_crawls_and_loses_nothing(link):
     assert took > 2.0  # it did crawl: ~250 kB at 64 kB/s
 
 
+def cut(link, sent: list[float]) -> tuple[int, int, float]:
+    """Nothing gets through either way for CUT_S, nothing is closed (a frozen link); returns
+    the fixes sent before and by its end, and when it ended."""
+    link.toxiproxy.toxic(link.proxy_name(), "timeout", timeout=0)
+    before = len(sent)
+    time.sleep(CUT_S)
+    link.toxiproxy.heal(link.proxy_name(), "timeout")
+    return before, len(sent), time.time()
+
+
 def test_a_cut_longer_than_the_lease_loses_no_fix_and_raises_no_propeller_alert(link):
     sent = link.sail("cut", 24.0)
     assert wait_for(lambda: fixes_in(link, "cut") > 10, 10.0)
     time.sleep(3.0)
-    link.toxiproxy.toxic(link.proxy_name(), "timeout", timeout=0)  # nothing gets through, nothing closes
-    cut_at, before = time.time(), len(sent)
-    time.sleep(CUT_S)
-    link.toxiproxy.heal(link.proxy_name(), "timeout")
-    back_at, during = time.time(), len(sent)
+    before, during, back_at = cut(link, sent)
     assert wait_for(lambda: fixes_in(link, "cut") >= during, 15.0)
     recovered_s = time.time() - back_at
     assert wait_for(lambda: len(sent) == 120, 15.0)
@@ -320,3 +326,18 @@ def test_a_link_that_comes_back_on_the_second_router_endpoint(link):
           f"{len(sent) - before} fixes sent since, every one stepped in order")
     assert first_live < (LEASE_MS + OPEN_TIMEOUT_MS) / 1e3 + 3.0
     assert propeller_alerts(link, "two") == []
+
+
+def test_a_full_buffer_drops_the_oldest_and_the_shore_counts_them(link):
+    sent = link.sail("small", 16.0, buffer=10)
+    assert wait_for(lambda: fixes_in(link, "small") > 10, 10.0)
+    before, during, _ = cut(link, sent)
+    assert wait_for(lambda: len(sent) == 80, 15.0)
+    assert wait_for(lambda: fixes_in(link, "small") + link.estimator.vessels["small"].lost_by_seq >= len(sent), 15.0)
+    state = link.estimator.vessels["small"]
+    print(f"\nlinks: buffer of 10 through an {CUT_S:.0f} s cut: {during - before} fixes sent during it, "
+          f"{state.lost_by_seq} dropped (counted as lost_by_seq), the rest stepped in order")
+    assert state.fixes + state.lost_by_seq == len(sent)
+    # all but the newest 10 of the cut, and of the second or so until the session is back
+    assert during - before - 11 <= state.lost_by_seq <= during - before
+    assert not state.rejected and not link.estimator.fleet.twins["small"].rejections  # in order
