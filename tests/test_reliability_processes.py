@@ -149,10 +149,9 @@ def workers_see(session, names) -> bool:
     return all((stats := query(session, f"propwatch/workers/{w}", WorkerStats)) and set(stats.workers) == set(names) for w in names)
 
 
-def sim_vessel(start, endpoint, name, *faults, speed=10, duration=200, config=None):
-    link = ("--zenoh-config", config) if config else ("--connect", endpoint)
+def sim_vessel(start, endpoint, name, *faults, speed=10, duration=200):
     fault_args = [a for f in faults for a in ("--fault", f)]
-    return start(name, "vessel", *link, "--id", name, "--source", "sim:", "--scenario", "straight",
+    return start(name, "vessel", "--connect", endpoint, "--id", name, "--source", "sim:", "--scenario", "straight",
                  "--duration", duration, "--speed", speed, *fault_args)  # fmt: skip
 
 
@@ -164,15 +163,16 @@ def journal_rows(path) -> list[Alert]:
         journal.close()
 
 
-def raised(alerts, vessel, kinds=LOSS_KINDS) -> set:
-    """The distinct raises of loss alerts: a suspended alert that resumes keeps its since_s."""
-    return {(a.alert_id, a.since_s) for a in alerts if a.vessel == vessel and a.kind in kinds and a.state == "firing"}
+def raised(alerts, vessel) -> set:
+    """The distinct raises of a vessel's loss alerts (a suspended alert resumes with its since_s)."""
+    return {(a.alert_id, a.since_s) for a in alerts if a.vessel == vessel and a.kind in LOSS_KINDS and a.state == "firing"}
 
 
 def test_a_router_restart_mid_stream_every_service_reconnects_within_5_s(world, tmp_path):
     router, watch, start = world
     ep, journal = router.endpoint, tmp_path / "alerts.sqlite"
-    fixes, faults, alerts = Tap(watch, all_vessels("gnss"), GnssFix), Tap(watch, all_vessels("fault"), FaultEstimate), Tap(watch, all_vessels("alert"), Alert)
+    fixes = {v: Tap(watch, vessel_key(v, "gnss"), GnssFix) for v in ("faulty", "healthy")}
+    faults, alerts = Tap(watch, all_vessels("fault"), FaultEstimate), Tap(watch, all_vessels("alert"), Alert)
     start("aggregator", "aggregator", "--connect", ep, "--journal", journal)
     start("estimator", "estimator", "--connect", ep, "--id", "w1")
     assert wait_for(lambda: fleet(watch) == {} and workers_see(watch, ["w1"]), 30.0, 0.2)
@@ -187,13 +187,15 @@ def test_a_router_restart_mid_stream_every_service_reconnects_within_5_s(world, 
     router.start()
     up = time.monotonic()
 
-    def first(tap, vessel, after_t_s):
-        return next((at for at, m in tap.poll() if at >= up and getattr(m, "vessel", vessel) == vessel and m.t_s > after_t_s), None)
+    def first(tap, after_t_s, vessel=None):  # a fix has no vessel field: its tap is the vessel's own
+        for each in (*fixes.values(), faults):  # a tap times what it drains: drain them all at once
+            each.poll()
+        return next((at for at, m in tap.poll() if at >= up and m.t_s > after_t_s and (vessel is None or m.vessel == vessel)), None)
 
     back = {}
     for v in vessels:  # the vessel agent publishes again, and the estimator estimates past the cut
-        for what, tap, after in (("vessel", fixes, 0.0), ("estimator", faults, before[v])):
-            at = wait_for(lambda: first(tap, v, after), 10.0)
+        for what, tap, after, name in (("vessel", fixes[v], 0.0, None), ("estimator", faults, before[v], v)):
+            at = wait_for(lambda: first(tap, after, name), 10.0)
             assert at, f"{what}: nothing of {v} after the restart"
             back[f"{what} {v}"] = at - up
     # the aggregator answers again and judges estimates newer than any before the cut
