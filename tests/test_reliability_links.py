@@ -8,7 +8,8 @@ is scaled from 30 s to 8 s (still longer than the lease: the vessel's session is
 comes back), and the aggregator's stale/link_lost times from 10/60 s to 2/5 s.
 
 Toxiproxy (github.com/Shopify/toxiproxy, `go install .../cmd/server@v2.11.0`) is found at
-$TOXIPROXY_SERVER, else $(go env GOPATH)/bin/server; without it these tests fail. Run with -s
+$TOXIPROXY_SERVER, else .venv/toxiproxy/server (the README's test command puts it there), else
+$(go env GOPATH)/bin/server; without it these tests fail. Run with -s
 to see the measured figures (lines starting "links:").
 """
 
@@ -17,6 +18,7 @@ import os
 import socket
 import statistics
 import subprocess
+import sys
 import threading
 import time
 import urllib.request
@@ -49,8 +51,12 @@ BOTH = ("upstream", "downstream")  # upstream: vessel -> router
 
 
 def toxiproxy_server() -> str:
+    """$TOXIPROXY_SERVER, else where the README's test command installs it (.venv/toxiproxy),
+    else Go's own bin directory."""
     path = os.environ.get("TOXIPROXY_SERVER")
     if not path:
+        path = str(Path(sys.prefix) / "toxiproxy" / "server")
+    if not os.access(path, os.X_OK):
         gopath = subprocess.run(["go", "env", "GOPATH"], capture_output=True, text=True).stdout.strip() if _has_go() else ""
         path = str(Path(gopath or Path.home() / "go") / "bin" / "server")
     if not os.access(path, os.X_OK):
