@@ -40,7 +40,7 @@ def test_operator_commands_and_a_clean_sigterm(router, tmp_path):
     ]
     try:
         time.sleep(3.0)  # both up and hearing each other
-        vessel = start("vessel", "--connect", router, "--id", "otter-9", "--source", "sim:", "--duration", "200",
+        vessel = start("vessel", "--connect", router, "--id", "otter-9", "--source", "sim:", "--duration", "600",
                        "--fault", "port:0.3@30", "--speed", "10", "--scenario", "straight")  # fmt: skip
         services.append(vessel)
         deadline = time.monotonic() + 25
@@ -66,7 +66,9 @@ def test_operator_commands_and_a_clean_sigterm(router, tmp_path):
             finally:
                 process.kill()
     assert '"msg": "aggregator down' in services[0].stderr.read()
-    assert services[2].returncode == 0  # the vessel agent stopped mid-voyage, cleanly
+    # the vessel agent stopped mid-voyage (60 s of it at 10x: the SIGTERM must not meet its own
+    # shutdown after a voyage that ended, where the default action is back: -15 under load), cleanly
+    assert services[2].returncode == 0
 
 
 def test_status_without_an_aggregator_exits_2(router):
