@@ -25,7 +25,6 @@ from services.aggregator.service import run_aggregator
 from services.estimator.core import EstimatorCore
 from services.estimator.hulls import HullStore
 from services.estimator.service import run_estimator
-from services.tracer.service import recording, run_tracer
 from services.runtime import load_settings, setup_logging, stop_on_signals, zenoh_config
 from services.twin.alerting import default_rules
 from services.vessel.agent import BUFFER, run_vessel
@@ -146,6 +145,10 @@ def run_aggregator_cmd(args) -> int:
 
 
 def run_tracer_cmd(args) -> int:
+    # rerun-sdk takes seconds to import: only the tracer (and the demo) pay for it, not every
+    # service that restarts
+    from services.tracer.service import recording, run_tracer
+
     setup_logging(args.log_format)
     rec = recording(save=args.save, connect=args.connect, serve=args.serve)
     stop = stop_on_signals()

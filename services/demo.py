@@ -25,7 +25,6 @@ from services.estimator.core import EstimatorCore
 from services.estimator.hulls import HullStore
 from services.estimator.service import run_estimator
 from services.runtime import free_tcp_endpoint, setup_logging, zenoh_config
-from services.tracer.service import recording, run_tracer
 from services.twin.calibration import calibrate
 from services.twin.otter_params import params_to_toml
 from services.twin.scenarios import SCENARIOS, parse_fault
@@ -89,6 +88,8 @@ def run_demo(args) -> int:
 
 
 def _run(args, sessions, journal, hulls, stop) -> int:
+    from services.tracer.service import recording, run_tracer  # rerun-sdk: seconds to import, so not for every command
+
     watch, estimator_a, estimator_b, aggregator, fleet, tracer = sessions
     core = aggregator_core(dict(AGGREGATOR_DEFAULTS, journal=journal))
     tracer_stop = threading.Event()  # stops after the others: it records to the end
