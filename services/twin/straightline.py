@@ -76,7 +76,7 @@ def _ref(value) -> str:
 
 
 def _is(value, number: float) -> bool:
-    return isinstance(value, Number) and not isinstance(value, bool) and value == number
+    return isinstance(value, Number) and value == number  # a constant mask (True, False) folds too
 
 
 class Tape:
