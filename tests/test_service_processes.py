@@ -95,9 +95,12 @@ def test_a_vessel_agent_on_a_live_nmea_tcp_receiver(router):
         except OSError:
             return
         with conn:
-            for i in range(0, len(log), 10):
-                conn.sendall(b"\r\n".join(log[i : i + 10]) + b"\r\n")
-                time.sleep(0.05)
+            try:
+                for i in range(0, len(log), 10):
+                    conn.sendall(b"\r\n".join(log[i : i + 10]) + b"\r\n")
+                    time.sleep(0.05)
+            except OSError:  # the agent hung up: it was told to stop before the log ended
+                return
             time.sleep(30)  # stays connected and silent until the agent is told to stop
 
     threading.Thread(target=serve, daemon=True).start()
