@@ -335,12 +335,9 @@ class AekfBank:
         else:
             self.reset(slot, y)
             innovation, excited, frozen = [np.nan] * self.m, [False] * self.p, True
-        return StepResult(
-            excited=np.array([excited], dtype=bool),
-            frozen=np.array([frozen]),
-            reset=np.array([not finite]),
-            innovation=np.array([innovation], dtype=float),
-        )
+        flags = np.array([[*excited, frozen, not finite]], dtype=bool)  # one array, three views
+        p = self.p
+        return StepResult(excited=flags[:, :p], frozen=flags[:, p], reset=flags[:, p + 1], innovation=np.array([innovation], dtype=float))
 
     def _step_many(self, slots: np.ndarray, y: np.ndarray, u: np.ndarray, dt: np.ndarray) -> StepResult:
         """All stepped vessels at once, a (k,) array per entry. Consecutive slots (a fleet
