@@ -269,33 +269,35 @@ def test_a_64_kB_per_s_link_crawls_and_loses_nothing(link):
     assert took > 2.0  # it did crawl: ~250 kB at 64 kB/s
 
 
-def cut(link, sent: list[float]) -> tuple[int, int, float]:
-    """Nothing gets through either way for CUT_S, nothing is closed (a frozen link); returns
+def cut(link, sent: list[float], cut_s: float = CUT_S) -> tuple[int, int, float]:
+    """Nothing gets through either way for cut_s, nothing is closed (a frozen link); returns
     the fixes sent before and by its end, and when it ended."""
     link.toxiproxy.toxic(link.proxy_name(), "timeout", timeout=0)
     before = len(sent)
-    time.sleep(CUT_S)
+    time.sleep(cut_s)
     link.toxiproxy.heal(link.proxy_name(), "timeout")
     return before, len(sent), time.time()
 
 
-def test_a_cut_longer_than_the_lease_loses_no_fix_and_raises_no_propeller_alert(link):
-    sent = link.sail("cut", 24.0)
+@pytest.mark.parametrize("cut_s", [CUT_S, 30.0])  # scaled with the lease, and the issue's own 30 s
+def test_a_cut_longer_than_the_lease_loses_no_fix_and_raises_no_propeller_alert(link, cut_s):
+    voyage_s = cut_s + 16.0
+    sent = link.sail("cut", voyage_s)
     assert wait_for(lambda: fixes_in(link, "cut") > 10, 10.0)
     time.sleep(3.0)
-    before, during, back_at = cut(link, sent)
+    before, during, back_at = cut(link, sent, cut_s)
     assert wait_for(lambda: fixes_in(link, "cut") >= during, 15.0)
     recovered_s = time.time() - back_at
-    assert wait_for(lambda: len(sent) == 120, 15.0)
+    assert wait_for(lambda: len(sent) == round(5 * voyage_s), 15.0)
     last = assert_kept_in_order(link, "cut", sent)
     heard = [wall for h, wall in link.health_arrivals() if h.vessel == "cut"]
     gap = max(b - a for a, b in zip(heard, heard[1:]))  # no health while nothing came, then the backlog's
     first_live = min(arrived for _, arrived in link.arrivals() if arrived > back_at) - back_at
-    print(f"\nlinks: {CUT_S:.0f} s cut (lease {LEASE_MS / 1e3:.0f} s): {during - before} fixes sent during it, all stepped "
+    print(f"\nlinks: {cut_s:.0f} s cut (lease {LEASE_MS / 1e3:.0f} s): {during - before} fixes sent during it, all stepped "
           f"{recovered_s:.2f} s after the link came back (the first live fix {first_live:.2f} s after it); "
           f"no health for {gap:.1f} s")  # fmt: skip
-    assert during - before >= CUT_S * 5 - 2 and recovered_s < 10.0
-    assert CUT_S - 1.0 < gap < CUT_S + 5.0  # health shows the gap
+    assert during - before >= cut_s * 5 - 2 and recovered_s < 10.0
+    assert cut_s - 1.0 < gap < cut_s + 5.0  # health shows the gap
     assert last.link.latency_s < 1.0  # ... and the link back to normal
     link_states = [(a.level, a.state) for a in link.alerts() if a.vessel == "cut" and a.kind == "link_lost"]
     assert link_states == [("warning", "stale"), ("critical", "firing"), ("warning", "resolved"), ("critical", "resolved")], link_states
