@@ -45,12 +45,17 @@ def _stacked(entries: list, vessels: int) -> np.ndarray:
     return out if rows is entries else out[:, 0]
 
 
+def _entries_of_arrays(model: Model, x, dt_s, hull):
+    """``model.entries`` for stacked arrays x (V, n), dt (V,), hull (V, q): one (V,) column an entry."""
+    return model.entries(list(x.T), np.asarray(dt_s, dtype=float), list(hull.T), VECTOR)
+
+
 class _Stacked:
     """``transition`` from ``entries``, shared by the models."""
 
     def transition(self, x, dt_s, hull):
         vessels = len(x)
-        fx, F, B = self.entries(list(x.T), np.asarray(dt_s, dtype=float), list(hull.T), VECTOR)
+        fx, F, B = _entries_of_arrays(self, x, dt_s, hull)
         return _stacked(fx, vessels), _stacked(F, vessels), _stacked(B, vessels)
 
 
@@ -62,7 +67,7 @@ def measurement_matrix(model: Model) -> np.ndarray:
 def plant_step(model: Model, x, u, theta, dt_s, hull=None) -> np.ndarray:
     """x+ = f(x) + B (I - diag theta) u, the model used as a plant (stacked over V)."""
     hull = np.broadcast_to(model.default_params, (len(x), len(model.param_names))) if hull is None else hull
-    fx, _, B = model.entries(list(x.T), np.asarray(dt_s, dtype=float), list(hull.T), VECTOR)
+    fx, _, B = _entries_of_arrays(model, x, dt_s, hull)
     effective = list(((1.0 - theta) * u).T)
     return _stacked([f + sum(b * e for b, e in zip(row, effective)) for f, row in zip(fx, B)], len(x))
 
