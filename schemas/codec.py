@@ -15,7 +15,7 @@ ENCODINGS = (JSON, MSGPACK)
 
 _json_encoder = msgspec.json.Encoder()
 _msgpack_encoder = msgspec.msgpack.Encoder()
-_decoders: dict[tuple[str, type], object] = {}
+_decoders: dict[tuple[str, type], object] = {}  # (encoding as given, kind) -> decode
 
 
 class DecodeError(ValueError):
@@ -33,21 +33,24 @@ def encode(message: msgspec.Struct, encoding: str = JSON) -> bytes:
 
 
 def _decoder(encoding: str, kind: type):
+    """The decoder for an encoding as Zenoh reports it (e.g. 'application/json', maybe with a
+    ';schema' suffix); an empty or unknown one is refused rather than guessed. Cached by the
+    string as given: a sample's encoding is parsed once, not per sample."""
     key = (encoding, kind)
     if key not in _decoders:
-        module = msgspec.json if encoding == JSON else msgspec.msgpack
-        _decoders[key] = module.Decoder(kind)
+        base = (encoding or "").split(";", 1)[0]
+        if base not in ENCODINGS:
+            raise DecodeError("bad_encoding", f"encoding {encoding!r} is neither {JSON} nor {MSGPACK}")
+        if len(_decoders) >= 1024:  # a sender cycling through junk suffixes must not grow it
+            _decoders.clear()
+        _decoders[key] = (msgspec.json if base == JSON else msgspec.msgpack).Decoder(kind).decode
     return _decoders[key]
 
 
 def decode(payload: bytes, encoding: str, kind: type):
-    """bytes -> Struct. Zenoh reports encodings as e.g. 'application/json' (maybe with a
-    ';schema' suffix); an empty or unknown one is refused rather than guessed."""
-    base = (encoding or "").split(";", 1)[0]
-    if base not in ENCODINGS:
-        raise DecodeError("bad_encoding", f"encoding {encoding!r} is neither {JSON} nor {MSGPACK}")
+    """bytes -> Struct, or DecodeError with the counted reason."""
     try:
-        return _decoder(base, kind).decode(payload)
+        return _decoder(encoding, kind)(payload)
     except msgspec.ValidationError as error:
         raise DecodeError("wrong_schema", str(error)) from None
     except msgspec.DecodeError as error:

@@ -19,3 +19,4 @@ def test_bench_twin_prints_json_per_model():
     for result in results:
         assert set(result["batched_steps_per_s"]) == {"1", "3"} and set(result["scattered_steps_per_s"]) == {"3"}
         assert result["single_vessel_steps_per_s"] > 0 and result["twin_fixes_per_s"] > 0
+        assert set(result["fleet_fixes_per_s"]) == {"1", "3"} and min(result["fleet_fixes_per_s"].values()) > 0

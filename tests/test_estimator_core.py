@@ -58,15 +58,14 @@ def test_a_taken_over_vessel_warm_starts_from_the_last_published_estimate():
     cmd = PropulsionCommand(t_s=0.0, port_rpm_cmd=690.0, stbd_rpm_cmd=690.0)
     donor.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON, 0.0)
     put_fix(donor, "v1", 0.0)
-    donor.step(0.0)
-    last = donor.fault_message("v1", donor.vessels["v1"].estimate)
+    [last] = [m for _, m in donor.step(0.0) if isinstance(m, FaultEstimate)]
     last = msgspec.structs.replace(last, port_loss=0.31, stbd_loss=0.02)
     heir = EstimatorCore("a")
     heir.ingest_fault("fleet/v1/fault", encode(last, JSON), JSON)
     heir.ingest_command("fleet/v1/propulsion", encode(cmd, JSON), JSON, 5.0)
     put_fix(heir, "v1", 5.0)
-    heir.step(5.0)
-    assert heir.vessels["v1"].estimate.theta == {"port": 0.31, "stbd": 0.02}
+    [first] = [m for _, m in heir.step(5.0) if isinstance(m, FaultEstimate)]
+    assert (first.port_loss, first.stbd_loss) == (0.31, 0.02)
 
 
 def test_health_counts_lost_fixes_and_every_rejection():

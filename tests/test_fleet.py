@@ -6,16 +6,30 @@ import pytest
 from services.twin.fleet import Fleet
 from services.twin.scenarios import parse_fault, s_turn_path, straight_path
 from services.twin.simulator import SimConfig, simulate
-from services.twin.twin import FixRejected, Twin, TwinConfig
+from services.twin.twin import STATUSES, Twin, TwinConfig
 
 OTTER = TwinConfig(model="otter")
+FIX = ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")
 
 
 def fix_kwargs(log, i, commands=True):
-    kwargs = {k: float(log[k][i]) for k in ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")}
+    kwargs = {k: float(log[k][i]) for k in FIX}
     if commands:
         kwargs["commands"] = (float(log["port_rpm_cmd"][i]), float(log["stbd_rpm_cmd"][i]))
     return kwargs
+
+
+def feed(fleet, batch):
+    """Feed [(vessel, kwargs)] (fix only); returns [(vessel, Estimate or reason)] in order."""
+    vessels = [v for v, _ in batch]
+    out = [None] * len(batch)
+    for rows, fed in fleet.feed(vessels, *([kw[k] for _, kw in batch] for k in FIX)):
+        for j, i in enumerate(fed.accepted.tolist()):
+            out[rows[i]] = (vessels[rows[i]], fed.estimate(j))
+        for i, reason in enumerate(fed.reason):
+            if reason is not None:
+                out[rows[i]] = (vessels[rows[i]], reason)
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -24,50 +38,94 @@ def logs():
         "a": simulate(SimConfig(straight_path(), duration_s=60.0, faults=[parse_fault("port:0.3@20")], seed=1)),
         "b": simulate(SimConfig(s_turn_path(), duration_s=60.0, seed=2)),
         "c": simulate(SimConfig(straight_path(30.0), duration_s=60.0, seed=3)),
+        "d": simulate(SimConfig(s_turn_path(), duration_s=60.0, seed=4)),
     }
 
 
 def test_a_fleet_step_equals_each_twin_alone(logs):
-    fleet, alone = Fleet(), {}
+    """Two models (two groups); per tick the otter vessels' commands in one call, then
+    everyone's fixes in one, against each twin fed its own fixes with their commands."""
+    fleet, alone, statuses = Fleet(), {}, set()
     for vessel in logs:
-        config = TwinConfig() if vessel == "c" else OTTER  # two models: two banks
+        config = TwinConfig() if vessel in "cd" else OTTER
         fleet.add(vessel, config)
         alone[vessel] = Twin(config)
-    events = [(v, fix_kwargs(log, i, commands=(v != "c"))) for i in range(len(logs["a"]["t_s"])) for v, log in logs.items()]
-    sizes = np.random.default_rng(0).integers(1, 8, len(events))  # batches of 1 to 7 fixes,
-    start = 0  # often with one vessel twice: stepped in order, one round after the other
-    for size in sizes:
-        batch = events[start : start + size]
-        start += size
-        for (vessel, est), (_, kwargs) in zip(fleet.feed(batch), batch):
-            ref = alone[vessel].feed(**kwargs).theta
-            assert est.theta == pytest.approx(ref, abs=1e-12)
+    for i in range(len(logs["a"]["t_s"])):
+        otters = [v for v in logs if v in "ab"]
+        cmds = [fix_kwargs(logs[v], i)["commands"] for v in otters]
+        assert fleet.command(otters, [logs[v]["t_s"][i] for v in otters], *zip(*cmds)) == [None, None]
+        for vessel, est in feed(fleet, [(v, fix_kwargs(log, i, commands=False)) for v, log in logs.items()]):
+            ref = alone[vessel].feed(**fix_kwargs(logs[vessel], i, commands=vessel in "ab"))
+            assert est.theta == pytest.approx(ref.theta, abs=1e-12)
+            assert est.loss == pytest.approx(ref.loss, abs=1e-12) and est.status == ref.status
+            statuses.add(est.status)
     for vessel, twin in fleet.twins.items():
         ref = alone[vessel]
         np.testing.assert_allclose(twin.bank.x[twin.slot], ref.bank.x[ref.slot], rtol=0, atol=1e-9)
         assert twin.bank.theta[twin.slot].tolist() != [0.0, 0.0]
+    assert {"warming_up", "ok"} <= statuses
+
+
+def test_a_vessel_twice_in_a_batch_is_stepped_in_order(logs):
+    fleet, alone = Fleet(), {v: Twin() for v in "cd"}
+    for vessel in "cd":
+        fleet.add(vessel, TwinConfig())
+    events = [(v, fix_kwargs(logs[v], i, commands=False)) for i in range(len(logs["c"]["t_s"])) for v in "cd"]
+    sizes = np.random.default_rng(0).integers(1, 8, len(events))  # batches of 1 to 7 fixes,
+    start = 0  # often with one vessel two or more times: one round after the other
+    for size in sizes:
+        batch = events[start : start + size]
+        start += size
+        for (vessel, est), (_, kwargs) in zip(feed(fleet, batch), batch):
+            assert est.theta == pytest.approx(alone[vessel].feed(**kwargs).theta, abs=1e-12)
 
 
 def test_rejections_stay_with_their_vessel(logs):
     fleet = Fleet()
     fleet.add("a", OTTER)
     fleet.add("b", OTTER)
-    first = fleet.feed([("a", fix_kwargs(logs["a"], 0)), ("b", fix_kwargs(logs["b"], 0))])
+    first = [fix_kwargs(logs[v], 0) for v in "ab"]
+    assert fleet.command(["a", "b"], [f["t_s"] for f in first], *zip(*(f["commands"] for f in first))) == [None, None]
+    feed(fleet, [("a", fix_kwargs(logs["a"], 0)), ("b", fix_kwargs(logs["b"], 0))])
     bad = dict(fix_kwargs(logs["a"], 1), lat_deg=float("nan"))
-    out = fleet.feed([("a", bad), ("b", fix_kwargs(logs["b"], 1))])
-    assert isinstance(out[0][1], FixRejected) and out[0][1].reason == "non_finite"
+    out = feed(fleet, [("a", bad), ("b", fix_kwargs(logs["b"], 1))])
+    assert out[0] == ("a", "non_finite")
     assert out[1][1].t_s == pytest.approx(logs["b"]["t_s"][1])
     assert fleet.twins["a"].rejections == {"non_finite": 1} and not fleet.twins["b"].rejections
-    assert [v for v, _ in first] == ["a", "b"]
+    assert fleet.command(["a", "b"], [1.0, 2.0], [float("inf"), 5000.0], [0.0, 0.0]) == ["bad_command", "command_out_of_range"]
+
+
+def test_an_otter_fix_before_any_command_is_refused():
+    fleet = Fleet()
+    fleet.add("a", OTTER)
+    assert feed(fleet, [("a", dict(zip(FIX, (1.0, 60.0, 10.0, 1.0, 45.0))))]) == [("a", "no_command")]
 
 
 def test_a_vessel_that_leaves_frees_its_slot(logs):
     fleet = Fleet()
-    fleet.add("a", OTTER)
-    fleet.feed([("a", fix_kwargs(logs["a"], 0))])
+    fleet.add("a", OTTER).command(0.0, 600.0, 600.0)
+    feed(fleet, [("a", fix_kwargs(logs["a"], 0))])
     bank, slot = fleet.twins["a"].bank, fleet.twins["a"].slot
     fleet.remove("a")
     assert not bank.active[slot]
-    fleet.add("a", OTTER, theta0=(0.3, 0.0))  # warm start on return
-    est = fleet.feed([("a", fix_kwargs(logs["a"], 1))])[0][1]
+    fleet.add("a", OTTER, theta0=(0.3, 0.0)).command(0.0, 600.0, 600.0)  # warm start on return
+    est = feed(fleet, [("a", fix_kwargs(logs["a"], 1))])[0][1]
     assert est.theta == {"port": 0.3, "stbd": 0.0}
+    assert STATUSES[0] == est.status  # a fresh slot starts over: no shafts, no history carried over
+
+
+def test_many_vessels_grow_the_group_and_keep_their_rows():
+    """Past the group's first capacity (64), every vessel still has its own origin and state."""
+    fleet, n = Fleet(), 200
+    for i in range(n):
+        fleet.add(f"v{i}", TwinConfig())
+    vessels = [f"v{i}" for i in range(n)]
+    lat = 60.0 + 0.01 * np.arange(n)
+    for k in range(3):
+        [(rows, fed)] = fleet.feed(vessels, np.full(n, 1.0 + k), lat + 1e-5 * k, np.full(n, 10.0), np.full(n, 1.1), np.zeros(n))
+        assert fed.reason == [None] * n
+    origins = [fleet.twins[v].origin.lat0_deg for v in vessels]
+    assert origins == pytest.approx(lat.tolist())
+    # each made the same two steps north of its own origin: no row saw another's
+    assert fed.x[0, 0] > 1.0
+    np.testing.assert_allclose(fed.x, np.broadcast_to(fed.x[0], fed.x.shape), rtol=1e-2, atol=1e-6)

@@ -5,8 +5,9 @@
 Prints a JSON list, one object per model: batched_steps_per_s per fleet size (one bank stepping
 all V vessels each call), scattered_steps_per_s (V vessels on every other slot of a bank, so
 the step gathers and scatters), single_vessel_steps_per_s (the per-vessel fallback: 100 vessels
-in one bank, stepped one call each) and twin_fixes_per_s (the per-vessel Twin facade:
-validation, geodesy, GNSS inputs, the filter and the estimate).
+in one bank, stepped one call each), twin_fixes_per_s (the per-vessel Twin facade:
+validation, geodesy, GNSS inputs or thrust, the filter and the estimate) and fleet_fixes_per_s
+per fleet size (the same work for V vessels a call of ``Fleet.feed``, as a worker runs it).
 """
 
 import argparse
@@ -18,6 +19,7 @@ import time
 import numpy as np
 
 from services.twin.aekf import AekfBank
+from services.twin.fleet import Fleet
 from services.twin.models import MODELS
 from services.twin.twin import Twin, TwinConfig
 
@@ -68,6 +70,25 @@ def bench_twin(model_name: str, seconds: float) -> float:
     return _rate(feed, 1, seconds)
 
 
+def bench_fleet(model_name: str, vessels: int, seconds: float) -> float:
+    """Fixes per second through ``Fleet.feed`` for V vessels a call (and ``Fleet.command``
+    for the otter model, a command per fix): the whole per-fix work as arrays."""
+    fleet, names = Fleet(), [f"v{i}" for i in range(vessels)]
+    for name in names:
+        fleet.add(name, TwinConfig(model=model_name))
+    lat0, state = 63.0 + 1e-3 * np.arange(vessels), {"t": 0.0}
+    rpm = np.full(vessels, 690.0)
+
+    def feed():
+        t = state["t"] = state["t"] + 0.2
+        times = np.full(vessels, t)
+        if model_name == "otter":
+            fleet.command(names, times - 0.01, rpm, rpm)
+        fleet.feed(names, times, lat0 + 1e-6 * t, np.full(vessels, 10.40 + 2e-6 * t), np.full(vessels, 1.5), np.full(vessels, (10.0 * t) % 360.0))
+
+    return _rate(feed, vessels, seconds)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print JSON (the only output format)")
@@ -84,6 +105,7 @@ def main() -> None:
                 "scattered_steps_per_s": {str(v): round(bench_bank(name, v, args.seconds, "scattered")) for v in sizes if v > 1},
                 "single_vessel_steps_per_s": round(bench_bank(name, 100, args.seconds, "one")),
                 "twin_fixes_per_s": round(bench_twin(name, args.seconds)),
+                "fleet_fixes_per_s": {str(v): round(bench_fleet(name, v, args.seconds)) for v in sizes},
                 "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}, numpy {np.__version__}",
             }
         )

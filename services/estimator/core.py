@@ -15,9 +15,10 @@ frozen (hull "learned") and the vessel's twin restarts on it.
 import collections
 import logging
 import math
+import operator
 from dataclasses import dataclass, field
 
-from schemas.codec import DecodeError, decode, finite_fields
+from schemas.codec import JSON, DecodeError, decode, finite_fields
 from schemas.keys import BadKey, parse_vessel_key
 from schemas.messages import FaultEstimate, GnssFix, GnssQuality, LinkHealth, PropulsionCommand, VesselHealth, WorkerStats
 from services.estimator.hulls import HullStore
@@ -26,7 +27,7 @@ from services.burstlog import BurstLog
 from services.twin.calibration import calibrate
 from services.twin.fleet import Fleet
 from services.twin.isolation import split_losses
-from services.twin.twin import FixRejected, TwinConfig
+from services.twin.twin import STATUSES, FedFixes, TwinConfig
 
 RATE_WINDOW_S = 10.0
 MAX_AHEAD_OF_WALL_S = 86400.0  # replays run ahead of the wall clock, but not by a day
@@ -45,17 +46,36 @@ class VesselState:
     last_seq: int | None = None
     lost_by_seq: int = 0
     last_fix_wall_s: float | None = None
-    latency_s: float | None = None
     fix_times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))  # for the rate
-    gnss: GnssQuality = GnssQuality()
+    last_fix: GnssFix | None = None  # the latest accepted (its receiver quality goes into health)
     next_publish_s: float = -math.inf
     next_health_s: float = -math.inf
-    estimate: object = None  # the twin's latest Estimate
+    t_s: float | None = None  # the latest estimate's time and status
+    status: str = "warming_up"
     last_command: tuple[float, float, float] | None = None  # (t_s, port rpm, stbd rpm)
     learning: list = field(default_factory=list)  # fixes collected to learn the hull from
     dirty: bool = False  # something to report (a rejection, say) since the last health
     last_health_wall_s: float = -math.inf
     resets_before: int = 0  # filter resets of twins this vessel had before its current one
+
+
+_by_time_commands_first = operator.itemgetter(0, 1)
+
+
+def _count_seq(state: VesselState, seq: int) -> None:
+    """Link health from the seq of fixes the twin took (a refused one says nothing of the link)."""
+    if state.last_seq is not None and seq > state.last_seq + 1:
+        state.lost_by_seq += seq - state.last_seq - 1
+    state.last_seq = seq if state.last_seq is None else max(seq, state.last_seq)
+
+
+def _latency_s(state: VesselState) -> float | None:
+    """Arrival of the latest accepted fix after its receiver time: meaningful only when the
+    vessel's clock and ours agree."""
+    if state.last_fix is None:
+        return None
+    latency = state.last_fix_wall_s - state.last_fix.t_s
+    return latency if -5.0 < latency < 3600.0 else None
 
 
 class EstimatorCore:
@@ -75,7 +95,7 @@ class EstimatorCore:
         self.bad_keys = collections.Counter()  # samples whose key names no valid vessel
         self._burst = BurstLog(log)  # every refusal is counted; each kind is logged once per burst
         self.last_published: dict[str, FaultEstimate] = {}  # any worker's, for warm starts
-        self._queue: list[tuple[str, GnssFix | PropulsionCommand, float]] = []  # (vessel, message, arrival wall s)
+        self._queue: list[tuple] = []  # (t_s, 0 for a command | 1 for a fix, vessel, message, arrival wall s)
         self.processed_fixes = 0
         self._routes: dict[str, str | None] = {}  # key -> its vessel if we own it, else None
 
@@ -93,25 +113,19 @@ class EstimatorCore:
         return gone
 
     # --- edge -------------------------------------------------------------------------
-    def _vessel(self, key: str, topic: str) -> str | None:
+    def _route(self, key: str, topic: str) -> str | None:
+        """The vessel a key names if it is ours and on ``topic``, else None (remembered per key)."""
         try:
-            vessel = self._routes[key]
-        except KeyError:
-            try:
-                vessel, got = parse_vessel_key(key)
-            except BadKey as bad:  # never remembered: every one is counted
-                self.bad_keys[bad.reason] += 1
-                self._burst.warning(bad.reason, f"refused a sample on {key}: {bad}")
-                return None
-            if got != topic or not self.owns(vessel):
-                vessel = None
-            if len(self._routes) >= ROUTES_MAX:
-                self._routes.clear()
-            self._routes[key] = vessel
-        if vessel is None:
+            vessel, got = parse_vessel_key(key)
+        except BadKey as bad:  # never remembered: every one is counted
+            self.bad_keys[bad.reason] += 1
+            self._burst.warning(bad.reason, f"refused a sample on {key}: {bad}")
             return None
-        if vessel not in self.vessels:
-            self.vessels[vessel] = VesselState()
+        if got != topic or not self.owns(vessel):
+            vessel = None
+        if len(self._routes) >= ROUTES_MAX:
+            self._routes.clear()
+        self._routes[key] = vessel
         return vessel
 
     def _refuse(self, vessel: str, reason: str, detail: str) -> None:
@@ -128,7 +142,9 @@ class EstimatorCore:
         except DecodeError as error:
             self._refuse(vessel, error.reason, f"{kind.__name__}: {error}")
             return None
-        if not finite_fields(message):
+        # JSON has no NaN and msgspec refuses numbers out of float range: only MessagePack can
+        # carry a non-finite value (and the check costs as much as the decoding)
+        if not encoding.startswith(JSON) and not finite_fields(message):
             self._refuse(vessel, "non_finite", f"{kind.__name__} with NaN or inf")
             return None
         return message
@@ -144,52 +160,38 @@ class EstimatorCore:
         except (BadKey, DecodeError):
             pass  # not ours to judge: the aggregator counts what it cannot read
 
-    def _accept(self, key: str, topic: str, payload: bytes, encoding: str, kind: type):
-        """(vessel, message) for a sample of a vessel we own that decodes and is finite."""
-        vessel = self._vessel(key, topic)
-        message = self._decode(vessel, payload, encoding, kind) if vessel is not None else None
-        return (vessel, message) if message is not None else (None, None)
+    def ingest_commands(self, samples, wall_s: float) -> None:
+        """Samples (key, payload, encoding) from fleet/*/propulsion that arrived at wall_s."""
+        self._ingest(samples, wall_s, "propulsion", PropulsionCommand, 0)
 
-    def _too_far_ahead(self, vessel: str, t_s: float, wall_s: float) -> bool:
-        """A vessel time more than a day past our clock is a broken receiver, not a vessel."""
-        if t_s > wall_s + MAX_AHEAD_OF_WALL_S:
-            self._refuse(vessel, "future_timestamp", f"t_s {t_s}, a day past our clock")
-            return True
-        return False
+    def ingest_fixes(self, samples, wall_s: float) -> None:
+        """Samples (key, payload, encoding) from fleet/*/gnss that arrived at wall_s."""
+        self._ingest(samples, wall_s, "gnss", GnssFix, 1)
 
     def ingest_command(self, key: str, payload: bytes, encoding: str, wall_s: float) -> None:
-        vessel, cmd = self._accept(key, "propulsion", payload, encoding, PropulsionCommand)
-        if cmd is not None and not self._too_far_ahead(vessel, cmd.t_s, wall_s):
-            self._queue.append((vessel, cmd, wall_s))
+        self.ingest_commands([(key, payload, encoding)], wall_s)
 
     def ingest_fix(self, key: str, payload: bytes, encoding: str, wall_s: float) -> None:
-        vessel, fix = self._accept(key, "gnss", payload, encoding, GnssFix)
-        if fix is not None and not self._too_far_ahead(vessel, fix.t_s, wall_s):
-            self._queue.append((vessel, fix, wall_s))
+        self.ingest_fixes([(key, payload, encoding)], wall_s)
 
-    def _apply_command(self, vessel: str, cmd: PropulsionCommand) -> None:
-        state = self.vessels[vessel]
-        if state.model != "otter":  # commands arrive: the command-aware twin takes over
-            state.model = "otter"
-            self._retire_twin(vessel)
-        twin = self._twin(vessel)
-        try:
-            twin.command(cmd.t_s, cmd.port_rpm_cmd, cmd.stbd_rpm_cmd)
-            state.last_command = (cmd.t_s, cmd.port_rpm_cmd, cmd.stbd_rpm_cmd)
-        except FixRejected:
-            state.dirty = True  # counted in the twin's rejections
-
-    def _accepted_fix(self, vessel: str, fix: GnssFix, wall_s: float) -> None:
-        """Link health, from fixes the twin took (a refused one says nothing of the link)."""
-        state = self.vessels[vessel]
-        latency = wall_s - fix.t_s  # meaningful only when the vessel's clock and ours agree
-        state.latency_s = latency if -5.0 < latency < 3600.0 else None
-        state.last_fix_wall_s = wall_s
-        if fix.seq is not None:
-            if state.last_seq is not None and fix.seq > state.last_seq + 1:
-                state.lost_by_seq += fix.seq - state.last_seq - 1
-            state.last_seq = max(fix.seq, state.last_seq if state.last_seq is not None else fix.seq)
-        state.gnss = GnssQuality(fix=fix.fix, hdop=fix.hdop, sats=fix.sats)
+    def _ingest(self, samples, wall_s: float, topic: str, kind: type, rank: int) -> None:
+        """Queue what decodes, is finite and is ours; count the rest (a loop, not a call per
+        sample: at fleet rates the calls would cost as much as the decoding)."""
+        routes, vessels, queue = self._routes, self.vessels, self._queue
+        horizon = wall_s + MAX_AHEAD_OF_WALL_S  # a day past our clock is a broken receiver, not a vessel
+        for key, payload, encoding in samples:
+            vessel = routes[key] if key in routes else self._route(key, topic)
+            if vessel is None:
+                continue
+            if vessel not in vessels:
+                vessels[vessel] = VesselState()
+            message = self._decode(vessel, payload, encoding, kind)
+            if message is None:
+                continue
+            if message.t_s > horizon:
+                self._refuse(vessel, "future_timestamp", f"t_s {message.t_s}, a day past our clock")
+                continue
+            queue.append((message.t_s, rank, vessel, message, wall_s))
 
     def _forget(self, vessel: str) -> None:
         """Drop everything about a vessel (handed over, or silent for long)."""
@@ -205,10 +207,14 @@ class EstimatorCore:
             state.resets_before += twin.resets
             self.fleet.remove(vessel)
 
-    def _twin(self, vessel: str):
-        twin = self.fleet.twins.get(vessel)
-        if twin is not None:
-            return twin
+    def _ensure_twins(self, vessels: list[str]) -> None:
+        twins = self.fleet.twins
+        for vessel in vessels:
+            if vessel not in twins:
+                self._new_twin(vessel)
+
+    def _new_twin(self, vessel: str):
+        """A new twin for the vessel, on its model and hull."""
         state = self.vessels[vessel]
         hull, state.hull = self.hulls.lookup(vessel) if state.model == "otter" else (TwinConfig().hull, "book")
         if state.hull == "book" and state.model == "otter" and self.learn_s > 0.0:
@@ -228,23 +234,25 @@ class EstimatorCore:
         report."""
         queue, self._queue = self._queue, []
         out, health_due = [], set()
-        # Per vessel, commands and fixes in vessel-time order (a command applies from its t_s);
-        # fixes of many vessels are stepped together between the commands that separate them.
-        queue.sort(key=lambda item: (item[1].t_s, isinstance(item[1], GnssFix)))
-        batch, in_batch = [], set()
-        for vessel, message, wall in queue:
-            if vessel not in self.vessels:
+        # Per vessel, commands and fixes in vessel-time order (a command applies from its t_s):
+        # round n holds each vessel's n-th fix and the commands before it, and runs as arrays
+        # over the vessels, its commands first (at one time, a command before a fix).
+        queue.sort(key=_by_time_commands_first)
+        rounds, fixes_before, vessels = [], {}, self.vessels
+        for _, is_fix, vessel, message, wall in queue:
+            if vessel not in vessels:
                 continue  # handed over meanwhile
-            if isinstance(message, PropulsionCommand):
-                if vessel in in_batch:
-                    self._step_batch(batch, out, health_due)
-                    batch, in_batch = [], set()
-                self._apply_command(vessel, message)
+            n = fixes_before.get(vessel, 0)
+            if n == len(rounds):
+                rounds.append(([], []))
+            if is_fix:
+                rounds[n][1].append((vessel, message, wall))
+                fixes_before[vessel] = n + 1
             else:
-                self._twin(vessel)
-                batch.append((vessel, message, wall))
-                in_batch.add(vessel)
-        self._step_batch(batch, out, health_due)
+                rounds[n][0].append((vessel, message))
+        for commands, fixes in rounds:
+            self._apply_commands(commands)
+            self._step_fixes(fixes, out, health_due)
         for vessel, state in list(self.vessels.items()):
             if state.last_fix_wall_s is not None and wall_s - state.last_fix_wall_s > self.evict_after_s:
                 self._forget(vessel)  # silent for long: its memory goes, a return starts over
@@ -254,34 +262,67 @@ class EstimatorCore:
                 state.dirty, state.last_health_wall_s = False, wall_s
         return out
 
-    def _step_batch(self, batch, out, health_due) -> None:
-        items = [(v, {"t_s": f.t_s, "lat_deg": f.lat_deg, "lon_deg": f.lon_deg, "sog_mps": f.sog_mps, "cog_deg": f.cog_deg})
-                 for v, f, _ in batch]  # fmt: skip
-        for (_, kwargs), (vessel, fix, wall), (_, result) in zip(items, batch, self.fleet.feed(items)):
+    def _apply_commands(self, commands: list[tuple[str, PropulsionCommand]]) -> None:
+        if not commands:
+            return
+        for vessel, _ in commands:
             state = self.vessels[vessel]
-            state.dirty = True
-            if isinstance(result, FixRejected):  # counted in the twin's rejections
-                self._burst.warning(f"{vessel}/{result.reason}", f"vessel {vessel}: refused a fix: {result}")
-                continue
-            self._accepted_fix(vessel, fix, wall)
-            self.processed_fixes += 1
-            state.fixes += 1
-            state.fix_times.append(result.t_s)
-            state.estimate = result
-            if result.t_s >= state.next_publish_s:  # every period of vessel time, even in a burst
-                state.next_publish_s = result.t_s + self.publish_period_s
-                out.append((vessel, self.fault_message(vessel, result)))
-            if result.t_s >= state.next_health_s:
-                state.next_health_s = result.t_s + self.health_period_s
-                health_due.add(vessel)  # its health goes out after this step
-            if state.hull == "learning":  # after publishing: this estimate is still the book hull's
-                self._learn(vessel, state, kwargs)
+            if state.model != "otter":  # commands arrive: the command-aware twin takes over
+                state.model = "otter"
+                self._retire_twin(vessel)
+        self._ensure_twins([v for v, _ in commands])
+        vessels, cmds = [v for v, _ in commands], [c for _, c in commands]
+        reasons = self.fleet.command(vessels, [c.t_s for c in cmds], [c.port_rpm_cmd for c in cmds], [c.stbd_rpm_cmd for c in cmds])
+        for vessel, cmd, reason in zip(vessels, cmds, reasons):
+            if reason is None:
+                self.vessels[vessel].last_command = (cmd.t_s, cmd.port_rpm_cmd, cmd.stbd_rpm_cmd)
+            else:  # counted in the twin's rejections
+                self.vessels[vessel].dirty = True
+                self._burst.warning(f"{vessel}/{reason}", f"vessel {vessel}: refused a command: {reason}")
 
-    def _learn(self, vessel: str, state: VesselState, fix: dict) -> None:
+    def _step_fixes(self, batch: list[tuple[str, GnssFix, float]], out, health_due) -> None:
+        """One round's fixes (each vessel once) through the fleet, then each vessel's books."""
+        if not batch:
+            return
+        vessels, fixes = [v for v, _, _ in batch], [f for _, f, _ in batch]
+        self._ensure_twins(vessels)
+        columns = ([getattr(f, name) for f in fixes] for name in ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg"))
+        learners = []
+        for rows, fed in self.fleet.feed(vessels, *columns):
+            rows = rows.tolist()
+            for i, reason in enumerate(fed.reason):
+                if reason is not None:  # counted in the twin's rejections
+                    vessel = vessels[rows[i]]
+                    self.vessels[vessel].dirty = True
+                    self._burst.warning(f"{vessel}/{reason}", f"vessel {vessel}: refused a fix: {fed.rejection(i)}")
+            due = []
+            for j, (i, t_s, status) in enumerate(zip(fed.accepted.tolist(), fed.t_s.tolist(), fed.status.tolist())):
+                vessel, fix, wall = batch[rows[i]]
+                state = self.vessels[vessel]
+                state.dirty, state.last_fix, state.last_fix_wall_s = True, fix, wall
+                state.fixes += 1
+                if fix.seq is not None:
+                    _count_seq(state, fix.seq)
+                state.t_s, state.status = t_s, STATUSES[status]
+                state.fix_times.append(t_s)
+                if t_s >= state.next_publish_s:  # every period of vessel time, even in a burst
+                    state.next_publish_s = t_s + self.publish_period_s
+                    due.append((j, vessel))
+                if t_s >= state.next_health_s:
+                    state.next_health_s = t_s + self.health_period_s
+                    health_due.add(vessel)  # its health goes out after this step
+                if state.hull == "learning":
+                    learners.append((vessel, state, fix))
+            self.processed_fixes += len(fed.accepted)
+            out += self.fault_messages(fed, due)
+        for learner in learners:  # after publishing: those estimates are still the book hull's
+            self._learn(*learner)
+
+    def _learn(self, vessel: str, state: VesselState, fix: GnssFix) -> None:
         """Collect a healthy fix; once learn_s are in, fit the hull and restart on it."""
         if state.last_command is not None:
-            state.learning.append((fix["t_s"], fix["lat_deg"], fix["lon_deg"], fix["sog_mps"], fix["cog_deg"], *state.last_command[1:]))
-        if not state.learning or fix["t_s"] - state.learning[0][0] < self.learn_s:
+            state.learning.append((fix.t_s, fix.lat_deg, fix.lon_deg, fix.sog_mps, fix.cog_deg, *state.last_command[1:]))
+        if not state.learning or fix.t_s - state.learning[0][0] < self.learn_s:
             return
         try:
             hull = calibrate(state.learning).params
@@ -296,21 +337,31 @@ class EstimatorCore:
         twin.command(t, port, stbd)
         log.info("vessel %s: hull learned from %.0f s and frozen", vessel, self.learn_s)
 
-    def fault_message(self, vessel: str, est) -> FaultEstimate:
-        state = self.vessels[vessel]
-        split = split_losses(est.loss["port"], est.loss["stbd"])
-        excitation = est.side_excitation
-        judged = state.hull != "learning"  # nothing is judged before the hull is learned
-        return FaultEstimate(
-            t_s=est.t_s, vessel=vessel, model=est.model, status=est.status if judged else "warming_up",
-            port_loss=est.loss["port"], stbd_loss=est.loss["stbd"],
-            port_loss_std=est.loss_std["port"], stbd_loss_std=est.loss_std["stbd"],
-            common_loss=split.common, port_one_sided=split.port, stbd_one_sided=split.stbd,
-            port_excited=est.side_excited["port"] and judged, stbd_excited=est.side_excited["stbd"] and judged,
-            port_excitation=excitation["port"], stbd_excitation=excitation["stbd"],
-            theta_a=est.theta.get("theta_a"), theta_r=est.theta.get("theta_r"),
-            state=est.state, hull=state.hull, worker=self.worker, fixes=state.fixes, seq=state.last_seq,
-        )  # fmt: skip
+    def fault_messages(self, fed: FedFixes, due: list[tuple[int, str]]) -> list[tuple[str, FaultEstimate]]:
+        """(vessel, FaultEstimate) for accepted fixes j of ``fed``, given as [(j, vessel)]."""
+        if not due:
+            return []
+        rows = [j for j, _ in due]
+        t_s, status, x = fed.t_s[rows].tolist(), fed.status[rows].tolist(), fed.x[rows].tolist()
+        loss, loss_std, excited, level = (a[rows].tolist() for a in (fed.loss, fed.loss_std, fed.side_excited, fed.side_excitation))
+        theta = fed.theta[rows].tolist()
+        model, kinematic = fed.model, fed.model.name == "kinematic"
+        out = []
+        for k, (_, vessel) in enumerate(due):
+            state = self.vessels[vessel]
+            split = split_losses(*loss[k])
+            judged = state.hull != "learning"  # nothing is judged before the hull is learned
+            out.append((vessel, FaultEstimate(
+                t_s=t_s[k], vessel=vessel, model=model.name, status=STATUSES[status[k]] if judged else "warming_up",
+                port_loss=loss[k][0], stbd_loss=loss[k][1], port_loss_std=loss_std[k][0], stbd_loss_std=loss_std[k][1],
+                common_loss=split.common, port_one_sided=split.port, stbd_one_sided=split.stbd,
+                port_excited=excited[k][0] and judged, stbd_excited=excited[k][1] and judged,
+                port_excitation=level[k][0], stbd_excitation=level[k][1],
+                theta_a=theta[k][0] if kinematic else None, theta_r=theta[k][1] if kinematic else None,
+                state=dict(zip(model.state_names, x[k])), hull=state.hull, worker=self.worker, fixes=state.fixes,
+                seq=state.last_seq,
+            )))  # fmt: skip
+        return out
 
     def health_message(self, vessel: str, wall_s: float | None) -> VesselHealth:
         state = self.vessels[vessel]
@@ -321,14 +372,13 @@ class EstimatorCore:
         times = state.fix_times  # the last 64 fixes: at 5 Hz the whole window
         recent = [t for t in times if t >= times[-1] - RATE_WINDOW_S] if times else []
         rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
-        est = state.estimate
         age = None if state.last_fix_wall_s is None or wall_s is None else max(0.0, wall_s - state.last_fix_wall_s)
         return VesselHealth(
-            t_s=est.t_s if est is not None else 0.0,
+            t_s=state.t_s if state.t_s is not None else 0.0,
             vessel=vessel,
-            link=LinkHealth(last_fix_age_s=age, fix_rate_hz=rate, fixes=state.fixes, lost_by_seq=state.lost_by_seq, latency_s=state.latency_s),
-            gnss=state.gnss,
-            estimator_status=est.status if est is not None else "warming_up",
+            link=LinkHealth(last_fix_age_s=age, fix_rate_hz=rate, fixes=state.fixes, lost_by_seq=state.lost_by_seq, latency_s=_latency_s(state)),
+            gnss=GnssQuality() if (fix := state.last_fix) is None else GnssQuality(fix=fix.fix, hdop=fix.hdop, sats=fix.sats),
+            estimator_status=state.status,  # type: ignore[arg-type]
             model=state.model,  # type: ignore[arg-type]
             hull=state.hull,  # type: ignore[arg-type]
             resets=state.resets_before + (twin.resets if twin is not None else 0),

@@ -83,12 +83,10 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
             for sample in drain(faults):
                 core.ingest_fault(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
             now = time.time()
-            for sample in drain(commands, BATCH):
-                busy = True
-                core.ingest_command(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
-            for sample in drain(gnss, BATCH):
-                busy = True
-                core.ingest_fix(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
+            for channel, ingest in ((commands, core.ingest_commands), (gnss, core.ingest_fixes)):
+                samples = [(str(s.key_expr), s.payload.to_bytes(), str(s.encoding)) for s in drain(channel, BATCH)]
+                busy |= bool(samples)
+                ingest(samples, now)
             for vessel, message in core.step(time.time()):
                 topic = "fault" if isinstance(message, FaultEstimate) else "health"
                 session.put(_key(vessel, topic), encode(message, encoding), encoding=wire)

@@ -1,30 +1,27 @@
 """Many vessels' twins stepped together (DESIGN 3.4, "Batch it").
 
-Twins that share a model and tuning share one ``AekfBank``; a batch of fixes is prepared vessel
-by vessel (validation, geodesy, inputs are per-vessel and cheap) and then every bank steps all
-its vessels in one call. A vessel appears at most once per bank step, so two fixes of the same
-vessel in one batch are stepped in order, one round after the other.
+Twins that share a model and tuning share one ``TwinGroup``; a batch of fixes (or commands)
+runs as arrays over each group's vessels at once. A vessel appears at most once per group
+call, so two fixes of the same vessel in one batch run in order, one round after the other.
 """
 
 import numpy as np
 
-from services.twin.aekf import AekfBank
-from services.twin.models import MODELS
-from services.twin.twin import Estimate, FixRejected, Twin, TwinConfig
+from services.twin.twin import FedFixes, Twin, TwinConfig, TwinGroup, group_key
 
 
 class Fleet:
     def __init__(self) -> None:
         self.twins: dict[str, Twin] = {}
-        self._banks: dict[tuple, AekfBank] = {}
+        self._groups: dict[TwinConfig, TwinGroup] = {}
 
     def add(self, vessel: str, config: TwinConfig, theta0=None) -> Twin:
         """Start a vessel's twin (``theta0`` warm-starts it); replaces any twin it had."""
         self.remove(vessel)
-        key = (config.model, config.tuning)
-        if key not in self._banks:
-            self._banks[key] = AekfBank(MODELS[config.model](), config.tuning, capacity=64)
-        twin = Twin(config, bank=self._banks[key], theta0=theta0)
+        key = group_key(config)
+        if key not in self._groups:
+            self._groups[key] = TwinGroup(config)
+        twin = Twin(config, theta0, group=self._groups[key])
         self.twins[vessel] = twin
         return twin
 
@@ -33,47 +30,34 @@ class Fleet:
         if twin is not None:
             twin.release()
 
-    def feed(self, fixes: list[tuple[str, dict]]) -> list[tuple[str, Estimate | FixRejected]]:
-        """Fixes as (vessel, Twin.feed keyword arguments), for vessels already added; returns
-        (vessel, estimate or the rejection) in the same order."""
-        results: list = [None] * len(fixes)
-        remaining = list(range(len(fixes)))
-        while remaining:
-            seen, this_round, later = set(), [], []
-            for i in remaining:
-                (later if fixes[i][0] in seen else this_round).append(i)
-                seen.add(fixes[i][0])
-            self._round(fixes, this_round, results)
-            remaining = later
-        return results
+    def feed(self, vessels: list[str], t_s, lat_deg, lon_deg, sog_mps, cog_deg) -> list[tuple[np.ndarray, FedFixes]]:
+        """Fixes of vessels already added, as columns (one row per fix, in time order per
+        vessel); returns (rows of the batch, what the group made of them) per group call."""
+        columns = [np.asarray(c, dtype=float) for c in (t_s, lat_deg, lon_deg, sog_mps, cog_deg)]
+        return [(rows, group.feed(slots, *(c[rows] for c in columns))) for rows, group, slots in self._calls(vessels)]
 
-    def _round(self, fixes, indices, results) -> None:
-        steps: dict[int, list] = {}  # id(bank) -> [(i, pending)]
-        for i in indices:
-            vessel, kwargs = fixes[i]
-            twin = self.twins[vessel]
-            try:
-                pending = twin.prepare(**kwargs)
-            except FixRejected as rejected:
-                results[i] = (vessel, rejected)
-                continue
-            except Exception as error:  # a bug of ours costs this one fix, never the batch
-                twin.rejections["internal_error"] += 1
-                results[i] = (vessel, FixRejected("internal_error", repr(error)))
-                continue
-            if pending.needs_step:
-                steps.setdefault(id(twin.bank), []).append((i, pending))
-            else:
-                results[i] = (vessel, twin.finish(pending))
-        for group in steps.values():
-            bank = group[0][1].twin.bank
-            slots = [p.twin.slot for _, p in group]
-            result = bank.step(
-                np.array(slots),
-                np.stack([p.y for _, p in group]),
-                np.stack([p.u for _, p in group]),
-                np.array([p.dt_s for _, p in group]),
-            )
-            for row, (i, pending) in enumerate(group):
-                est = pending.twin.finish(pending, result.excited[row], bool(result.frozen[row]), bool(result.reset[row]))
-                results[i] = (fixes[i][0], est)
+    def command(self, vessels: list[str], t_s, port_rpm_cmd, stbd_rpm_cmd) -> list:
+        """Propulsion commands as columns; returns None per accepted row, else the counted reason."""
+        t, rpm = np.asarray(t_s, dtype=float), np.stack([np.asarray(port_rpm_cmd, dtype=float), np.asarray(stbd_rpm_cmd, dtype=float)], axis=1)
+        reasons = [None] * len(vessels)
+        for rows, group, slots in self._calls(vessels):
+            for i, reason in zip(rows.tolist(), group.command(slots, t[rows], rpm[rows])):
+                reasons[i] = reason
+        return reasons
+
+    def _calls(self, vessels: list[str]):
+        """(rows, group, slots) per group call: each vessel once per call, its rows in order."""
+        twins = [self.twins[v] for v in vessels]
+        groups = {twin.group for twin in twins}
+        if len(groups) == 1 and len(set(twins)) == len(twins):  # the usual batch: one call
+            yield np.arange(len(twins)), groups.pop(), np.array([twin.slot for twin in twins], dtype=np.intp)
+            return
+        seen, rounds = {}, []
+        for i, twin in enumerate(twins):
+            r = seen[twin] = seen.get(twin, -1) + 1
+            if r == len(rounds):
+                rounds.append({})
+            rounds[r].setdefault(twin.group, []).append(i)
+        for by_group in rounds:
+            for group, rows in by_group.items():
+                yield np.array(rows, dtype=np.intp), group, np.array([twins[i].slot for i in rows], dtype=np.intp)

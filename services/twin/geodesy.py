@@ -28,6 +28,18 @@ def prime_vertical_radius_m(lat0_deg: float) -> float:
     return WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * s * s)
 
 
+def geodetic_to_ne_m(lat_deg, lon_deg, lat0_deg, lon0_deg, h0_m, flat_earth: bool = False):
+    """(north_m, east_m) of points at their origin's height, in the tangent frame at
+    (lat0, lon0, h0); every argument a scalar or an array (one origin per point: a fleet)."""
+    if flat_earth:  # eqs 27-28: dN = dmu R_M, dE = dl R_N cos(mu0), with the corrected meridian radius
+        r_m = meridian_radius_m(lat0_deg) + h0_m
+        r_n = prime_vertical_radius_m(lat0_deg) + h0_m
+        d_lon = (np.asarray(lon_deg) - lon0_deg + 180.0) % 360.0 - 180.0
+        return np.radians(np.asarray(lat_deg) - lat0_deg) * r_m, np.radians(d_lon) * r_n * np.cos(np.radians(lat0_deg))
+    n, e, _ = pymap3d.geodetic2ned(lat_deg, lon_deg, h0_m, lat0_deg, lon0_deg, h0_m, ell=WGS84)
+    return n, e
+
+
 @dataclass(frozen=True, slots=True)
 class NedOrigin:
     """A tangent-plane origin; positions are (north_m, east_m) on the ellipsoid at ``h0_m``.
@@ -51,10 +63,7 @@ class NedOrigin:
 
     def to_ne(self, lat_deg, lon_deg):
         """Geodetic (at the origin's height) -> (north_m, east_m). Scalars or arrays."""
-        if self.flat_earth:
-            return self._flat_to_ne(lat_deg, lon_deg)
-        n, e, _ = pymap3d.geodetic2ned(lat_deg, lon_deg, self.h0_m, self.lat0_deg, self.lon0_deg, self.h0_m, ell=WGS84)
-        return n, e
+        return geodetic_to_ne_m(lat_deg, lon_deg, self.lat0_deg, self.lon0_deg, self.h0_m, self.flat_earth)
 
     def to_geodetic(self, north_m, east_m):
         """(north_m, east_m) -> (lat_deg, lon_deg) of the point at the origin's height."""
@@ -68,15 +77,6 @@ class NedOrigin:
             lat, lon, h = pymap3d.ned2geodetic(north_m, east_m, d, self.lat0_deg, self.lon0_deg, self.h0_m, ell=WGS84)
             d = d + (h - self.h0_m)
         return lat, lon
-
-    def _flat_to_ne(self, lat_deg, lon_deg):
-        # eqs 27-28: dN = dmu R_M, dE = dl R_N cos(mu0), with the corrected meridian radius.
-        r_m = meridian_radius_m(self.lat0_deg) + self.h0_m
-        r_n = prime_vertical_radius_m(self.lat0_deg) + self.h0_m
-        d_lon = (np.asarray(lon_deg) - self.lon0_deg + 180.0) % 360.0 - 180.0
-        n = np.radians(np.asarray(lat_deg) - self.lat0_deg) * r_m
-        e = np.radians(d_lon) * r_n * np.cos(np.radians(self.lat0_deg))
-        return n, e
 
     def _flat_to_geodetic(self, north_m, east_m):
         r_m = meridian_radius_m(self.lat0_deg) + self.h0_m

@@ -4,8 +4,8 @@ When a vessel sends no propulsion commands, the kinematic model is driven by the
 acceleration a and the course rate r that the fixes themselves imply: a non-uniform
 second-order backward difference of speed and (unwrapped) course over the last three fixes,
 saturated, then smoothed by first-order low-pass filters. The functions broadcast over
-numpy arrays (``xp`` = SCALAR runs them on floats, as ``GnssInputEstimator`` does for the one
-vessel whose history it holds).
+numpy arrays (``xp`` lets the AEKF trace the angle wrap); ``update_inputs`` steps the histories
+of many vessels, held as columns, at once, and ``GnssInputEstimator`` is one vessel's.
 """
 
 import math
@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.twin.straightline import SCALAR, VECTOR
+from services.twin.columns import Columns
+from services.twin.straightline import VECTOR
 
 TAU = 2.0 * math.pi
 
@@ -79,59 +80,60 @@ class GnssInputs:
     restarted: bool  # this fix started a new history (first fix or gap)
 
 
+def input_columns(capacity: int = 1) -> Columns:
+    """Each vessel's input history: its last three fix times, speeds and unwrapped courses
+    (oldest first; ``n`` of them belong to the current history), the filtered (a, r) and
+    whether the course is held (it comes from a low-speed, meaningless COG)."""
+    return Columns(
+        capacity,
+        t=(np.nan, float, 3), speed=(0.0, float, 3), course=(0.0, float, 3), n=(0, np.int64),
+        a=(0.0, float), r=(0.0, float), held=(False, bool),
+    )  # fmt: skip
+
+
+def update_inputs(cols: Columns, rows: np.ndarray, t_s, sog_mps, cog_rad, cfg: InputConfig):
+    """Add one fix to each of ``rows`` (distinct, each fix after its row's last) and return
+    (a, r, course_rad, low_speed, restarted) per row, all arrays."""
+    n, t_last, course_last = cols.n[rows], cols.t[rows, 2], cols.course[rows, 2]
+    restarted = (n == 0) | (t_s - t_last > cfg.max_gap_s)
+    low_speed = sog_mps < cfg.min_speed_mps
+    # moving off a held course: it was never real, so differencing against it would invent a
+    # turn; the history restarts from this course, as after a gap
+    fresh = restarted | (cols.held[rows] & ~low_speed)
+    course = np.where(fresh, wrap_pi(cog_rad), np.where(low_speed, course_last, unwrap_next_rad(course_last, cog_rad)))
+    history = np.where((fresh & ~restarted)[:, None], course[:, None], cols.course[rows])
+    t = np.concatenate([cols.t[rows, 1:], t_s[:, None]], axis=1)
+    v = np.concatenate([cols.speed[rows, 1:], sog_mps[:, None]], axis=1)
+    c = np.concatenate([history[:, 1:], course[:, None]], axis=1)
+    n = np.where(restarted, 1, np.minimum(n + 1, 3))
+    a, r = np.where(restarted, 0.0, cols.a[rows]), np.where(restarted, 0.0, cols.r[rows])
+    with np.errstate(all="ignore"):  # rows with a shorter history compute garbage, unused
+        d1, d2 = t[:, 2] - t[:, 1], t[:, 1] - t[:, 0]
+        second = n == 3  # eqs 7-8 over three fixes, a first-order difference over two
+        a_c = np.where(second, backward_difference_2(v[:, 2], v[:, 1], v[:, 0], d1, d2), (v[:, 2] - v[:, 1]) / d1)
+        r_c = np.where(second, backward_difference_2(c[:, 2], c[:, 1], c[:, 0], d1, d2), (c[:, 2] - c[:, 1]) / d1)
+        a_f = lowpass_step(a, saturate(a_c, cfg.a_max_mps2), d1, cfg.tau_a_s)
+        r_f = lowpass_step(r, saturate(r_c, cfg.r_max_radps), d1, cfg.tau_r_s)
+    a, r = np.where(n >= 2, a_f, a), np.where(n >= 2, r_f, r)
+    cols.t[rows], cols.speed[rows], cols.course[rows] = t, v, c
+    cols.n[rows], cols.a[rows], cols.r[rows], cols.held[rows] = n, a, r, low_speed
+    return a, r, course, low_speed, restarted
+
+
 class GnssInputEstimator:
     """One vessel's input estimator: feed fixes in time order, get the filtered (a, r)."""
 
     def __init__(self, config: InputConfig = InputConfig()) -> None:
         self.config = config
-        self._t: list[float] = []  # last three fix times, oldest first
-        self._speed: list[float] = []
-        self._course: list[float] = []  # unwrapped course, rad
-        self._a = 0.0
-        self._r = 0.0
-        self._course_held = False  # the course history comes from a low-speed (meaningless) COG
+        self._cols = input_columns()
 
     def update(self, t_s: float, sog_mps: float, cog_rad: float) -> GnssInputs:
         """Add a fix. Raises ValueError on non-finite values or a time not after the last fix."""
         if not (math.isfinite(t_s) and math.isfinite(sog_mps) and math.isfinite(cog_rad)):
             raise ValueError("non-finite fix")
-        cfg = self.config
-        restarted = not self._t or t_s - self._t[-1] > cfg.max_gap_s
-        if not restarted and t_s <= self._t[-1]:
-            raise ValueError(f"fix time {t_s} is not after the previous fix {self._t[-1]}")
-        low_speed = sog_mps < cfg.min_speed_mps
-        if restarted:
-            self._t, self._speed, self._course = [], [], []
-            self._a = self._r = 0.0
-            course = wrap_pi(cog_rad, SCALAR)
-        elif low_speed:
-            course = self._course[-1]
-        elif self._course_held:  # moving off: the held course was never real, so differencing
-            course = wrap_pi(cog_rad, SCALAR)  # against it would invent a turn; restart from here
-            self._course = [course] * len(self._course)
-        else:
-            course = unwrap_next_rad(self._course[-1], cog_rad, SCALAR)
-        self._course_held = low_speed
-        self._t = (self._t + [t_s])[-3:]
-        self._speed = (self._speed + [sog_mps])[-3:]
-        self._course = (self._course + [course])[-3:]
-
-        if len(self._t) >= 2:
-            dt = self._t[-1] - self._t[-2]
-            a_c, r_c = self._raw_derivatives()
-            a_c = saturate(a_c, cfg.a_max_mps2, SCALAR)
-            r_c = saturate(r_c, cfg.r_max_radps, SCALAR)
-            self._a = lowpass_step(self._a, a_c, dt, cfg.tau_a_s, SCALAR)
-            self._r = lowpass_step(self._r, r_c, dt, cfg.tau_r_s, SCALAR)
-        return GnssInputs(self._a, self._r, course, len(self._t), low_speed, restarted)
-
-    def _raw_derivatives(self) -> tuple[float, float]:
-        t, v, c = self._t, self._speed, self._course
-        if len(t) == 2:  # two fixes: first-order difference until a third arrives
-            d = t[1] - t[0]
-            return (v[1] - v[0]) / d, (c[1] - c[0]) / d
-        d1, d2 = t[2] - t[1], t[1] - t[0]
-        return (
-            backward_difference_2(v[2], v[1], v[0], d1, d2),
-            backward_difference_2(c[2], c[1], c[0], d1, d2),
-        )
+        t_last = self._cols.t[0, 2]
+        if self._cols.n[0] and t_s <= t_last:
+            raise ValueError(f"fix time {t_s} is not after the previous fix {t_last}")
+        row, arrays = np.zeros(1, dtype=np.intp), (np.array([t_s]), np.array([sog_mps]), np.array([cog_rad]))
+        a, r, course, low_speed, restarted = update_inputs(self._cols, row, *arrays, self.config)
+        return GnssInputs(float(a[0]), float(r[0]), float(course[0]), int(self._cols.n[0]), bool(low_speed[0]), bool(restarted[0]))

@@ -1,25 +1,32 @@
-"""One vessel's digital twin: feed it GNSS fixes, get the fault estimate (DESIGN 3).
+"""The digital twin of vessels: feed it GNSS fixes, get the fault estimates (DESIGN 3).
 
-The facade validates each fix at the edge (a bad one raises ``FixRejected`` with a counted
-reason and never reaches the filter), places it in the vessel's local North-East frame,
-derives the inputs from GNSS when none are given, and steps an ``AekfBank`` slot.
+A ``TwinGroup`` runs the twins of many vessels that share a model and tuning, as arrays over
+the vessels of each batch: every fix is validated at the edge (a bad one is refused with a
+counted reason and never reaches the filter), placed in its vessel's local North-East frame,
+given its inputs (derived from GNSS, supplied, or the shafts' mean thrust under the propulsion
+commands), and stepped in the group's ``AekfBank``; the estimates come back as columns. Each
+vessel's state is one row of the group's columns (``services.twin.columns``). ``Twin`` is one
+vessel's view of a group: its own, or a ``Fleet``'s.
 """
 
 import math
+import numbers
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from types import SimpleNamespace
 from typing import Literal
 
 import numpy as np
 
 from services.twin.aekf import AekfBank, AekfConfig
-from services.twin.geodesy import NedOrigin
+from services.twin.columns import Columns
+from services.twin.geodesy import NedOrigin, geodetic_to_ne_m
+from services.twin.inputs import InputConfig, input_columns, saturate, update_inputs
 from services.twin.isolation import kinematic_side_losses
-from services.twin.inputs import GnssInputEstimator, InputConfig, saturate
 from services.twin.models import MODELS, OtterModel
 from services.twin.otter_params import OtterParams
 from services.twin.scenarios import SIDES
-from services.twin.thrust import RPM_PER_RADPS, shaft_lag_mean, thrust_n
+from services.twin.shafts import restart_clock, set_command, shaft_columns, take_mean_thrust
 
 Status = Literal["warming_up", "ok", "no_excitation", "reset"]
 
@@ -39,13 +46,6 @@ TUNING = {
     "kinematic": AekfConfig(q0=(1e-2, 1e-2, 1e-4, 1e-4), r0=_GNSS_R, lam=0.985, adapt=1.0, excitation_min=8.0),
     "otter": AekfConfig(q0=(1e-2, 1e-2, 1e-4, 1e-4, 1e-4), r0=_GNSS_R, lam=0.985, adapt=1.0, excitation_min=8.0),
 }
-
-
-def _all_finite(values) -> bool:
-    try:
-        return all(math.isfinite(v) for v in values)
-    except TypeError:  # not a number at all
-        return False
 
 
 class FixRejected(ValueError):
@@ -94,22 +94,284 @@ class Estimate:
     side_excitation: dict[str, float]  # smoothed excitation per propeller (see Twin.side_excitation)
 
 
-@dataclass(frozen=True, slots=True)
-class PendingFix:
-    """A validated fix on its way through the filter."""
+STATUSES: tuple[Status, ...] = ("warming_up", "ok", "no_excitation", "reset")  # FedFixes.status codes
+HULL_FIELDS = OtterParams.__struct_fields__
 
-    twin: "Twin"
-    t_s: float
-    y: np.ndarray
+
+@dataclass(frozen=True)
+class FedFixes:
+    """What a batch of fixes gave, as columns. ``reason[i]`` is None for an accepted fix, else
+    why it was refused (``detail[i]`` says more); the other arrays have a row per accepted
+    fix, in batch order (``accepted`` are their batch indices)."""
+
+    model: object
+    reason: list
+    detail: dict
+    accepted: np.ndarray
+    t_s: np.ndarray
+    status: np.ndarray  # codes into STATUSES
+    x: np.ndarray
+    theta: np.ndarray
+    theta_std: np.ndarray
+    excitation: np.ndarray
+    excited: np.ndarray
     u: np.ndarray
-    dt_s: float
-    low_speed: bool
-    needs_step: bool  # False on a (re)start: the fix initialises the state instead
+    low_speed: np.ndarray
+    loss: np.ndarray  # (k, 2): port, stbd
+    loss_std: np.ndarray
+    side_excited: np.ndarray
+    side_excitation: np.ndarray
+
+    def rejection(self, i: int) -> FixRejected:
+        return FixRejected(self.reason[i], self.detail[i])
+
+    def estimate(self, j: int) -> Estimate:
+        """Accepted fix j (of ``accepted``) as an Estimate."""
+        m = self.model
+        names = m.theta_names
+        return Estimate(
+            t_s=float(self.t_s[j]), model=m.name, status=STATUSES[self.status[j]],
+            state=dict(zip(m.state_names, self.x[j].tolist())),
+            theta=dict(zip(names, self.theta[j].tolist())),
+            theta_std=dict(zip(names, self.theta_std[j].tolist())),
+            excitation=dict(zip(names, self.excitation[j].tolist())),
+            excited=dict(zip(names, self.excited[j].tolist())),
+            inputs=dict(zip(m.input_names, self.u[j].tolist())),
+            low_speed=bool(self.low_speed[j]),
+            loss=dict(zip(SIDES, self.loss[j].tolist())),
+            loss_std=dict(zip(SIDES, self.loss_std[j].tolist())),
+            side_excited=dict(zip(SIDES, self.side_excited[j].tolist())),
+            side_excitation=dict(zip(SIDES, self.side_excitation[j].tolist())),
+        )  # fmt: skip
 
 
-@dataclass
+def group_key(config: TwinConfig) -> TwinConfig:
+    """What vessels must share to run in one group: all of the config but hull and origin,
+    which are per vessel."""
+    return replace(config, hull=OtterParams(), origin=None)
+
+
+class TwinGroup:
+    """The twins of vessels sharing a model and tuning (``group_key``), in the slots of one
+    ``AekfBank``; ``feed`` and ``command`` take a batch with each slot at most once."""
+
+    def __init__(self, config: TwinConfig, capacity: int = 64) -> None:
+        self.config = group_key(config)
+        self.bank = AekfBank(MODELS[config.model](), config.tuning, capacity=capacity)
+        self.model = self.bank.model
+        self.otter = isinstance(self.model, OtterModel)
+        self.rejections: list[Counter] = []  # per slot
+        self.inputs, self.shafts = input_columns(), shaft_columns()
+        self.cols = Columns(
+            t_last=(np.nan, float), behind=(0, np.int64), started=(False, bool),
+            fixes_since_start=(0, np.int64), t_start=(-np.inf, float), resets=(0, np.int64),
+            lat0=(np.nan, float), lon0=(np.nan, float), h0=(0.0, float), hull=(0.0, float, len(HULL_FIELDS)),
+        )  # fmt: skip
+        self._grow()
+
+    def _grow(self) -> None:
+        capacity = len(self.bank.active)
+        for cols in (self.cols, self.inputs, self.shafts):
+            cols.grow(capacity)
+        self.rejections += [Counter() for _ in range(capacity - len(self.rejections))]
+
+    def add(self, hull: OtterParams, origin: NedOrigin | None = None, theta0=None) -> int:
+        """A vessel's slot, fresh (``theta0`` warm-starts its fault estimate)."""
+        slot = self.bank.add(np.zeros(self.bank.m), theta0=theta0, hull=self.model.params_row(hull) if self.otter else None)
+        self._grow()
+        for cols in (self.cols, self.inputs, self.shafts):
+            cols.clear(slot)
+        self.rejections[slot] = Counter()
+        self.cols.hull[slot] = [getattr(hull, name) for name in HULL_FIELDS]
+        if origin is not None:
+            self.cols.lat0[slot], self.cols.lon0[slot], self.cols.h0[slot] = origin.lat0_deg, origin.lon0_deg, origin.h0_m
+        return slot
+
+    def remove(self, slot: int) -> None:
+        self.bank.remove(slot)
+
+    def origin(self, slot: int) -> NedOrigin | None:
+        cols = self.cols
+        if math.isnan(cols.lat0[slot]):
+            return None
+        return NedOrigin(float(cols.lat0[slot]), float(cols.lon0[slot]), float(cols.h0[slot]), self.config.flat_earth)
+
+    def _hull(self, slots: np.ndarray) -> SimpleNamespace:
+        return SimpleNamespace(**dict(zip(HULL_FIELDS, self.cols.hull[slots].T)))
+
+    def _refuse(self, slots, code, names, detail_of) -> tuple[list, dict]:
+        """Count the refusals (code > 0: names[code - 1]); (reason per row, detail per refused row)."""
+        reasons, details = [None] * len(slots), {}
+        for i in np.flatnonzero(code).tolist():
+            reasons[i] = names[code[i] - 1]
+            self.rejections[slots[i]][reasons[i]] += 1
+            details[i] = detail_of(i)
+        return reasons, details
+
+    def command(self, slots: np.ndarray, t_s: np.ndarray, rpm: np.ndarray) -> list:
+        """Propulsion commands (commanded shaft speeds, (k, 2) rpm) in force from t_s on;
+        returns None per accepted row, the counted reason per refused one."""
+        with np.errstate(invalid="ignore"):
+            code = _first_failing(
+                ~np.isfinite(rpm).all(axis=1),
+                np.abs(rpm).max(axis=1) > MAX_RPM,
+                ~np.isfinite(t_s) | (t_s > self.cols.t_last[slots] + MAX_COMMAND_LEAD_S),
+            )
+        reasons, _ = self._refuse(slots, code, COMMAND_REASONS, lambda i: f"command ({t_s[i]}, {rpm[i].tolist()})")
+        ok = code == 0
+        set_command(self.shafts, slots[ok], t_s[ok], rpm[ok], self._hull(slots[ok]))
+        return reasons
+
+    def feed(self, slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs=None, commands=None) -> FedFixes:
+        """Fixes (receiver time, WGS-84 position, speed and course over ground), one per slot.
+        ``inputs`` = (values (k, 2), given (k,)) overrides the kinematic model's GNSS-derived
+        (a, r); ``commands`` = (rpm (k, 2), given (k,)) is the propulsion command in force from
+        a fix on."""
+        code = self._validate(slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands)
+        reasons, details = self._refuse(slots, code, FIX_REASONS, lambda i: f"fix at t_s {t_s[i]} ({lat_deg[i]}, {lon_deg[i]}, {sog_mps[i]} m/s, {cog_deg[i]} deg)")
+        ok = np.flatnonzero(code == 0)
+        s, t = slots[ok], t_s[ok]
+        cols, hull = self.cols, self._hull(s)
+        new = np.isnan(cols.lat0[s])  # no origin yet: the first fix is
+        cols.lat0[s[new]], cols.lon0[s[new]] = lat_deg[ok][new], lon_deg[ok][new]
+        north, east = geodetic_to_ne_m(lat_deg[ok], lon_deg[ok], cols.lat0[s], cols.lon0[s], cols.h0[s], self.config.flat_earth)
+        a, r, course, low_speed, restarted = update_inputs(self.inputs, s, t, sog_mps[ok], np.radians(cog_deg[ok]), self.config.inputs)
+        u = self._step_inputs(s, t, a, r, hull, None if inputs is None else (inputs[0][ok], inputs[1][ok]))
+        if commands is not None:
+            given = commands[1][ok]
+            set_command(self.shafts, s[given], t[given], commands[0][ok][given], self._hull(s[given]))
+        y = np.stack([north, east, sog_mps[ok], course], axis=1)
+        started = ~cols.started[s] | restarted
+        self.bank.restart_state(s[started], y[started])
+        cols.started[s] = True
+        cols.fixes_since_start[s] = np.where(started, 1, cols.fixes_since_start[s] + 1)
+        cols.t_start[s] = np.where(started, t, cols.t_start[s])
+        dt = np.nan_to_num(t - cols.t_last[s], nan=0.0)
+        cols.t_last[s] = t
+        return self._finish(reasons, details, ok, s, t, y, u, dt, low_speed, started)
+
+    def _validate(self, slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands):
+        """Code into FIX_REASONS per row (0: accepted). Checks each fix alone,
+        then against its vessel's clock, then its command."""
+        with np.errstate(invalid="ignore"):
+            code = _first_failing(
+                ~(np.isfinite(t_s) & np.isfinite(lat_deg) & np.isfinite(lon_deg) & np.isfinite(sog_mps) & np.isfinite(cog_deg)),
+                np.abs(lat_deg) >= 90.0,  # no tangent frame at a pole (and no Otter sails there)
+                np.abs(lon_deg) > 180.0,
+                ~((sog_mps >= 0.0) & (sog_mps <= MAX_SOG_MPS)),
+                ~((cog_deg >= 0.0) & (cog_deg <= 360.0)),
+                np.zeros(len(slots), bool) if inputs is None else inputs[1] & ~np.isfinite(inputs[0]).all(axis=1),
+            )
+            clock = self._check_clock(slots, t_s, code == 0)
+            code = np.where(code == 0, clock, code)
+            given = np.zeros(len(slots), bool) if commands is None else commands[1]
+            rpm = np.zeros((len(slots), 2)) if commands is None else np.where(given[:, None], commands[0], 0.0)
+            command = _first_failing(
+                ~np.isfinite(rpm).all(axis=1),
+                np.abs(rpm).max(axis=1) > MAX_RPM,
+                (~given & ~self.shafts.commanded[slots]) if self.otter else np.zeros(len(slots), bool),
+            )
+        return np.where((code == 0) & (command > 0), command + FIX_REASONS.index("bad_command"), code)
+
+    def _check_clock(self, slots, t_s, checked) -> np.ndarray:
+        """Codes for the fixes that passed the checks alone (``checked``): a repeated or older
+        time is refused, but CLOCK_RESTART_AFTER older ones in a row restart the vessel's clock
+        (one bogus future fix, or a receiver clock reset, must not lock the vessel out)."""
+        cols = self.cols
+        gap = t_s - cols.t_last[slots]  # nan before a vessel's first fix: no check fails
+        repeated = checked & (gap >= 0.0) & (gap < MIN_FIX_GAP_S)
+        behind = checked & (gap < 0.0)
+        cols.behind[slots[behind]] += 1
+        restart = behind & (cols.behind[slots] >= CLOCK_RESTART_AFTER)
+        passed = checked & ~repeated & (~behind | restart)
+        cols.behind[slots[passed]] = 0
+        if restart.any():
+            s = slots[restart]
+            for slot in s.tolist():
+                self.rejections[slot]["clock_restart"] += 1
+            self.inputs.clear(s)  # inputs and shafts start over; the filter restarts its state
+            cols.t_last[s] = np.nan  # on this fix, and what it learned of the faults stays
+            restart_clock(self.shafts, s, t_s[restart])
+        code = np.zeros(len(slots), np.int64)
+        code[repeated] = FIX_REASONS.index("repeated_timestamp") + 1
+        code[behind & ~restart] = FIX_REASONS.index("out_of_order") + 1
+        return code
+
+    def _step_inputs(self, slots, t_s, a, r, hull, inputs) -> np.ndarray:
+        """u for the steps that end at these fixes."""
+        if self.otter:
+            return take_mean_thrust(self.shafts, slots, t_s, hull)
+        u = np.stack([a, r], axis=1)
+        if inputs is None:
+            return u
+        cfg = self.config.inputs  # supplied inputs are saturated like derived ones (eqs 7-8)
+        supplied = saturate(inputs[0], np.array([cfg.a_max_mps2, cfg.r_max_radps]))
+        return np.where(inputs[1][:, None], supplied, u)
+
+    def _finish(self, reasons, details, ok, s, t, y, u, dt, low_speed, started) -> FedFixes:
+        """Step the fixes that continue a history and gather every accepted fix's estimate."""
+        bank, cols, cfg = self.bank, self.cols, self.config
+        status = np.zeros(len(s), np.int64)  # warming_up, also on a (re)start: nothing stepped
+        excited = np.zeros((len(s), bank.p), bool)
+        step = np.flatnonzero(~started)
+        if len(step):
+            ss = s[step]
+            result = bank.step(ss, y[step], u[step], dt[step])
+            excited[step] = result.excited
+            reset = result.reset
+            cols.resets[ss[reset]] += 1
+            cols.fixes_since_start[ss[reset]], cols.t_start[ss[reset]] = 1, t[step][reset]
+            warm = (cols.fixes_since_start[ss] >= cfg.warmup_fixes) & (t[step] - cols.t_start[ss] >= cfg.warmup_s)
+            status[step] = np.where(reset, 3, np.where(warm, np.where(result.frozen | low_speed[step], 2, 1), 0))
+        theta, std, level = bank.theta[s], bank.theta_std(s), bank.excitation[s]
+        enough = level >= bank.config.excitation_min
+        if self.otter:
+            loss, loss_std, seen, side_level = theta, std, enough, level
+        else:
+            loss, loss_std, seen = self._kinematic_losses(theta, std, u, bank.x[s, 2], self._hull(s))
+            seen &= enough.all(axis=1)[:, None]
+            side_level = np.repeat(level.min(axis=1)[:, None], 2, axis=1)
+        return FedFixes(
+            model=self.model, reason=reasons, detail=details, accepted=ok, t_s=t, status=status,
+            x=bank.x[s], theta=theta, theta_std=std, excitation=level, excited=excited, u=u,
+            low_speed=low_speed, loss=loss, loss_std=loss_std, side_excited=seen & (status == 1)[:, None],
+            side_excitation=side_level,
+        )  # fmt: skip
+
+    @staticmethod
+    def _kinematic_losses(theta, std, u, speed, hull):
+        """(loss, loss_std, seen), each (k, 2), from theta and its 1-sigma ``std``."""
+
+        def losses(th_a, th_r):
+            port, stbd, port_seen, stbd_seen = kinematic_side_losses(th_a, th_r, u[:, 0], u[:, 1], speed, hull)
+            return np.stack([port, stbd], axis=1), np.stack([port_seen, stbd_seen], axis=1)
+
+        loss, seen = losses(theta[:, 0], theta[:, 1])
+        spread_a = losses(theta[:, 0] + std[:, 0], theta[:, 1])[0] - loss
+        spread_r = losses(theta[:, 0], theta[:, 1] + std[:, 1])[0] - loss
+        return loss, np.sqrt(spread_a**2 + spread_r**2), seen  # first-order propagation of theta's 1-sigma
+
+
+FIX_REASONS = ("non_finite", "lat_out_of_range", "lon_out_of_range", "sog_out_of_range", "cog_out_of_range",
+               "bad_inputs", "repeated_timestamp", "out_of_order", "bad_command", "command_out_of_range", "no_command")  # fmt: skip
+COMMAND_REASONS = ("bad_command", "command_out_of_range", "command_time_ahead")
+
+
+def _first_failing(*failed: np.ndarray) -> np.ndarray:
+    """Per row, 1 + the index of the first check that failed, 0 if none did."""
+    code = np.zeros(len(failed[0]), np.int64)
+    for i in range(len(failed) - 1, -1, -1):
+        code[failed[i]] = i + 1
+    return code
+
+
+def _numbers(values) -> bool:
+    return all(isinstance(v, numbers.Real) for v in values)
+
+
 class Twin:
-    """A single vessel's twin. ``rejections`` counts refused fixes by reason.
+    """A single vessel's twin: its own group, or its slot in a ``Fleet``'s (``group``).
+    ``rejections`` counts refused fixes and commands by reason.
 
     Inputs per model: ``kinematic`` derives (a, r) from the fixes unless ``inputs`` gives them;
     ``otter`` turns propulsion commands (rpm) into thrusts through the thrust law and the shaft
@@ -117,244 +379,69 @@ class Twin:
     (``command()``), and each step uses the mean thrust of the shafts since the previous fix.
     """
 
-    config: TwinConfig = field(default_factory=TwinConfig)
-    rejections: Counter = field(default_factory=Counter)
-    resets: int = 0
-    bank: AekfBank | None = None  # shared with other vessels of the same model and tuning
-    theta0: tuple[float, ...] | None = None  # warm start (the last estimate another worker published)
+    def __init__(self, config: TwinConfig = TwinConfig(), theta0=None, group: TwinGroup | None = None) -> None:
+        if group is None:
+            group = TwinGroup(config, capacity=1)
+        elif group.config != group_key(config):
+            raise ValueError("a shared group must run this twin's model and tuning")
+        self.config, self.group, self.bank, self.model = config, group, group.bank, group.model
+        self.slot: int | None = group.add(config.hull, config.origin, theta0)
+        self._rows = np.array([self.slot], dtype=np.intp)
 
-    def __post_init__(self) -> None:
-        if self.bank is None:
-            self.bank = AekfBank(MODELS[self.config.model](), self.config.tuning, capacity=1)
-        elif self.bank.model.name != self.config.model or self.bank.config != self.config.tuning:
-            raise ValueError("a shared bank must run this twin's model and tuning")
-        self.model = self.bank.model
-        self._inputs = GnssInputEstimator(self.config.inputs)
-        self._origin = self.config.origin
-        self._slot: int | None = None
-        self._t_last: float | None = None
-        self._fixes_since_start = 0
-        self._t_start = -math.inf  # vessel time of the last (re)start
-        self._behind = 0  # fixes in a row older than the last
-        self._n_cmd: np.ndarray | None = None  # the shaft command in force (port, stbd), rad/s
-        self._shaft_radps = np.zeros(2)  # the shafts' speed at _t_shaft
-        self._t_shaft = -math.inf
-        self._thrust_sum, self._thrust_time_s = np.zeros(2), 0.0  # thrust integral since the last fix
+    @property
+    def rejections(self) -> Counter:
+        return self.group.rejections[self.slot]
+
+    @property
+    def resets(self) -> int:
+        return int(self.group.cols.resets[self.slot])
 
     @property
     def origin(self) -> NedOrigin | None:
-        return self._origin
-
-    def command(self, t_s: float, port_rpm_cmd: float, stbd_rpm_cmd: float) -> None:
-        """A propulsion command (commanded shaft speeds, rpm) in force from t_s on."""
-        try:
-            self._validate_command((port_rpm_cmd, stbd_rpm_cmd))
-            if not math.isfinite(t_s) or (self._t_last is not None and t_s > self._t_last + MAX_COMMAND_LEAD_S):
-                raise FixRejected("command_time_ahead", f"command at {t_s} is past the newest fix {self._t_last} + {MAX_COMMAND_LEAD_S} s")
-        except FixRejected as rejected:
-            self.rejections[rejected.reason] += 1
-            raise
-        self._set_command(t_s, (port_rpm_cmd, stbd_rpm_cmd))
-
-    def feed(
-        self,
-        t_s: float,
-        lat_deg: float,
-        lon_deg: float,
-        sog_mps: float,
-        cog_deg: float,
-        inputs: tuple[float, ...] | None = None,
-        commands: tuple[float, float] | None = None,
-    ) -> Estimate:
-        """Add a fix (receiver time, WGS-84 position, speed and course over ground).
-        ``inputs`` overrides the kinematic model's GNSS-derived (a, r); ``commands`` is the
-        propulsion command (port, stbd rpm) in force from this fix on."""
-        pending = self.prepare(t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands)
-        if pending.needs_step:
-            result = self.bank.step([self._slot], pending.y[None, :], pending.u[None, :], np.array([pending.dt_s]))
-            return self.finish(pending, result.excited[0], bool(result.frozen[0]), bool(result.reset[0]))
-        return self.finish(pending)
-
-    def prepare(self, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs=None, commands=None) -> "PendingFix":
-        """Validate a fix and turn it into the filter's y, u and dt; raises FixRejected. The
-        caller steps the bank (alone, or with other vessels' fixes: ``Fleet``), then calls
-        ``finish``."""
-        try:
-            self._validate(t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs)
-            if commands is not None:
-                self._validate_command(commands)
-            elif isinstance(self.model, OtterModel) and self._n_cmd is None:
-                raise FixRejected("no_command", "the otter model needs a propulsion command first")
-        except FixRejected as rejected:
-            self.rejections[rejected.reason] += 1
-            raise
-        if self._origin is None:
-            self._origin = NedOrigin(lat_deg, lon_deg, flat_earth=self.config.flat_earth)
-        north, east = self._origin.to_ne(lat_deg, lon_deg)
-        derived = self._inputs.update(t_s, sog_mps, math.radians(cog_deg))
-        u = self._step_inputs(t_s, derived, inputs)
-        if commands is not None:
-            self._set_command(t_s, commands)
-        y = np.array([float(north), float(east), sog_mps, derived.course_rad])
-        started = self._slot is None or derived.restarted
-        if self._slot is None:
-            self._slot = self.bank.add(y, theta0=self.theta0, hull=self._hull_row())
-        elif derived.restarted:
-            self.bank.restart_state(self._slot, y)
-        if started:
-            self._fixes_since_start, self._t_start = 1, t_s
-        else:
-            self._fixes_since_start += 1
-        dt = t_s - self._t_last if self._t_last is not None else 0.0
-        self._t_last = t_s
-        return PendingFix(self, t_s, y, u, dt, derived.low_speed, needs_step=not started)
-
-    @property
-    def slot(self) -> int | None:
-        return self._slot
+        return self.group.origin(self.slot)
 
     def release(self) -> None:
-        """Give the vessel's slot back to a shared bank (the vessel moved to another worker)."""
-        if self._slot is not None:
-            self.bank.remove(self._slot)
-            self._slot = None
+        """Give the vessel's slot back to a shared group (the vessel moved to another worker)."""
+        self.group.remove(self.slot)
 
-    def finish(self, pending: "PendingFix", excited=None, frozen: bool = False, reset: bool = False) -> Estimate:
-        """The estimate after the bank has stepped this fix (or without a step, on a start)."""
-        status: Status = "warming_up"
-        if excited is None:
-            excited = np.zeros(self.bank.p, dtype=bool)
-        elif reset:
-            self.resets += 1
-            self._fixes_since_start, self._t_start = 1, pending.t_s
-            status = "reset"
-        elif self._fixes_since_start >= self.config.warmup_fixes and pending.t_s - self._t_start >= self.config.warmup_s:
-            status = "no_excitation" if frozen or pending.low_speed else "ok"
-        return self._estimate(pending.t_s, status, excited, pending.u, pending.low_speed)
+    def _refuse(self, reason: str, detail: str):
+        self.rejections[reason] += 1
+        raise FixRejected(reason, detail)
 
-    def _hull_row(self):
-        return self.model.params_row(self.config.hull) if isinstance(self.model, OtterModel) else None
+    def command(self, t_s: float, port_rpm_cmd: float, stbd_rpm_cmd: float) -> None:
+        """A propulsion command (commanded shaft speeds, rpm) in force from t_s on; raises
+        FixRejected."""
+        if not _numbers((t_s, port_rpm_cmd, stbd_rpm_cmd)):
+            self._refuse("bad_command", f"need numbers (t_s, port_rpm_cmd, stbd_rpm_cmd), got {(t_s, port_rpm_cmd, stbd_rpm_cmd)}")
+        rpm = np.array([[port_rpm_cmd, stbd_rpm_cmd]], dtype=float)
+        reason = self.group.command(self._rows, np.array([t_s], dtype=float), rpm)[0]
+        if reason is not None:
+            raise FixRejected(reason, f"command ({t_s}, {port_rpm_cmd}, {stbd_rpm_cmd})")
 
-    def _step_inputs(self, t_s: float, derived, inputs) -> np.ndarray:
-        """u for the step that ends at this fix."""
-        if isinstance(self.model, OtterModel):
-            self._advance_shafts(t_s)
-            hull = self.config.hull
-            if self._thrust_time_s > 0.0:
-                u = self._thrust_sum / self._thrust_time_s
-            else:
-                u = thrust_n(self._shaft_radps, hull.k_fwd, hull.k_rev)
-            self._thrust_sum, self._thrust_time_s = np.zeros(2), 0.0
-            return u
-        if inputs is None:
-            return np.array([derived.a_mps2, derived.r_radps])
-        cfg = self.config.inputs  # supplied inputs are saturated like derived ones (eqs 7-8)
-        return saturate(np.asarray(inputs, dtype=float), np.array([cfg.a_max_mps2, cfg.r_max_radps]))
-
-    def _set_command(self, t_s: float, rpm) -> None:
-        hull = self.config.hull
-        n_cmd = np.clip(np.asarray(rpm, dtype=float) / RPM_PER_RADPS, -hull.n_max_radps, hull.n_max_radps)
-        if self._n_cmd is None:  # the first command we hear of: take the shafts as settled on it
-            self._shaft_radps, self._t_shaft = n_cmd, t_s
-        self._advance_shafts(t_s)
-        self._n_cmd = n_cmd
-
-    def _advance_shafts(self, t_s: float) -> None:
-        """Run the shaft lag under the command in force up to t_s, integrating the thrust.
-        A message older than the shafts' clock (commands and fixes travel apart) moves nothing."""
-        if self._n_cmd is None or t_s <= self._t_shaft:
-            return
-        hull, dt = self.config.hull, t_s - self._t_shaft
-        n_mean, self._shaft_radps = shaft_lag_mean(self._shaft_radps, self._n_cmd, dt, hull.shaft_tau_s)
-        self._thrust_sum += dt * thrust_n(n_mean, hull.k_fwd, hull.k_rev)
-        self._thrust_time_s += dt
-        self._t_shaft = t_s
-
-    def _validate(self, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs) -> None:
+    def feed(self, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs=None, commands=None) -> Estimate:
+        """Add a fix (receiver time, WGS-84 position, speed and course over ground); raises
+        FixRejected. ``inputs`` overrides the kinematic model's GNSS-derived (a, r); ``commands``
+        is the propulsion command (port, stbd rpm) in force from this fix on."""
         values = (t_s, lat_deg, lon_deg, sog_mps, cog_deg)
-        if not _all_finite(values):
-            raise FixRejected("non_finite", f"fix values must be finite numbers, got {values}")
-        if abs(lat_deg) >= 90.0:  # no tangent frame at a pole (and no Otter sails there)
-            raise FixRejected("lat_out_of_range", f"|lat| >= 90: {lat_deg}")
-        if abs(lon_deg) > 180.0:
-            raise FixRejected("lon_out_of_range", f"|lon| > 180: {lon_deg}")
-        if not 0.0 <= sog_mps <= MAX_SOG_MPS:
-            raise FixRejected("sog_out_of_range", f"SOG must be in [0, {MAX_SOG_MPS}] m/s: {sog_mps}")
-        if not 0.0 <= cog_deg <= 360.0:
-            raise FixRejected("cog_out_of_range", f"COG must be in [0, 360] deg: {cog_deg}")
-        if inputs is not None:
-            if len(inputs) != len(self.model.input_names) or not _all_finite(inputs):
-                raise FixRejected("bad_inputs", f"need finite {self.model.input_names}, got {inputs}")
-        if self._t_last is not None:
-            if 0.0 <= t_s - self._t_last < MIN_FIX_GAP_S:
-                raise FixRejected("repeated_timestamp", f"t_s {t_s} repeats the last fix {self._t_last}")
-            if t_s < self._t_last:
-                self._behind += 1
-                if self._behind < CLOCK_RESTART_AFTER:
-                    raise FixRejected("out_of_order", f"t_s {t_s} is older than the last fix {self._t_last}")
-                # one bogus future fix (or a receiver clock reset) must not lock the vessel out
-                self.rejections["clock_restart"] += 1
-                self._restart_clock(t_s)
-        self._behind = 0
-
-    def _restart_clock(self, t_s: float) -> None:
-        """Take t_s as the vessel's time from now on: inputs and shafts start over (the filter
-        restarts its state on this fix; what it learned of the faults stays)."""
-        self._inputs = GnssInputEstimator(self.config.inputs)
-        self._t_last, self._behind = None, 0
-        self._t_shaft, self._thrust_sum, self._thrust_time_s = t_s, np.zeros(2), 0.0
-
-    def _validate_command(self, rpm) -> None:
-        if len(rpm) != 2 or not _all_finite(rpm):
-            raise FixRejected("bad_command", f"need finite (port_rpm_cmd, stbd_rpm_cmd), got {rpm}")
-        if max(abs(v) for v in rpm) > MAX_RPM:
-            raise FixRejected("command_out_of_range", f"|rpm| > {MAX_RPM}: {rpm}")
+        if not _numbers(values):
+            self._refuse("non_finite", f"fix values must be finite numbers, got {values}")
+        if inputs is not None and (len(inputs) != len(self.model.input_names) or not _numbers(inputs)):
+            self._refuse("bad_inputs", f"need finite {self.model.input_names}, got {inputs}")
+        if commands is not None and (len(commands) != 2 or not _numbers(commands)):
+            self._refuse("bad_command", f"need finite (port_rpm_cmd, stbd_rpm_cmd), got {commands}")
+        given = np.ones(1, bool)
+        fed = self.group.feed(
+            self._rows, *(np.array([v], dtype=float) for v in values),
+            inputs=None if inputs is None else (np.array([inputs], dtype=float), given),
+            commands=None if commands is None else (np.array([commands], dtype=float), given),
+        )  # fmt: skip
+        if fed.reason[0] is not None:
+            raise fed.rejection(0)
+        return fed.estimate(0)
 
     def side_excitation(self) -> dict[str, float]:
         """Smoothed excitation per propeller: theta's own for the otter model; for the kinematic
         model both sides rest on both directions, so the weaker one."""
-        if self._slot is None:
-            return {side: 0.0 for side in SIDES}
-        level = self.bank.excitation[self._slot]
-        per_side = level if isinstance(self.model, OtterModel) else np.full(2, level.min())
+        level = self.bank.excitation[self.slot]
+        per_side = level if self.group.otter else np.full(2, level.min())
         return dict(zip(SIDES, per_side.tolist()))
-
-    def _side_losses(self, u: np.ndarray, std: np.ndarray):
-        """(loss, loss_std, side_excited) per propeller, each a pair (port, stbd), from theta
-        and its 1-sigma ``std``."""
-        bank, slot = self.bank, self._slot
-        theta = bank.theta[slot]
-        enough = bank.excitation[slot] >= self.config.tuning.excitation_min
-        if isinstance(self.model, OtterModel):
-            return theta, std, enough
-        speed = bank.x[slot, 2]
-
-        def losses(th):
-            return kinematic_side_losses(th[0], th[1], u[0], u[1], speed, self.config.hull)
-
-        port, stbd, port_seen, stbd_seen = losses(theta)
-        spread = [np.subtract(losses(theta + np.eye(2)[j] * std[j])[:2], (port, stbd)) for j in range(2)]
-        loss_std = np.sqrt(spread[0] ** 2 + spread[1] ** 2)  # first-order propagation of theta's 1-sigma
-        return np.array([port, stbd]), loss_std, np.array([port_seen, stbd_seen]) & enough.all()
-
-    def _estimate(self, t_s, status, excited, u, low_speed) -> Estimate:
-        bank, slot, m = self.bank, self._slot, self.model
-        names = m.theta_names
-        std = bank.theta_std(slot)[0]
-        loss, loss_std, side_excited = self._side_losses(u, std)
-        return Estimate(
-            t_s=t_s,
-            model=m.name,
-            status=status,
-            state=dict(zip(m.state_names, bank.x[slot].tolist())),
-            theta=dict(zip(names, bank.theta[slot].tolist())),
-            theta_std=dict(zip(names, std.tolist())),
-            excitation=dict(zip(names, bank.excitation[slot].tolist())),
-            excited=dict(zip(names, (bool(e) for e in excited))),
-            inputs=dict(zip(m.input_names, u.tolist())),
-            low_speed=low_speed,
-            loss=dict(zip(SIDES, np.asarray(loss, dtype=float).tolist())),
-            loss_std=dict(zip(SIDES, np.asarray(loss_std, dtype=float).tolist())),
-            side_excited=dict(zip(SIDES, (bool(e) and status == "ok" for e in side_excited))),
-            side_excitation=self.side_excitation(),
-        )

@@ -1,0 +1,64 @@
+"""The shafts between propulsion commands and the otter model's input u = mean thrust (DESIGN 3.3).
+
+A command (commanded shaft speeds) is in force from its time on; the shafts follow it through
+their first-order lag. Each filter step uses the mean thrust of the shafts since the previous
+fix, integrated exactly under each command in force. Commands and fixes travel apart, so a
+message older than the shafts' clock moves nothing. State is one row per vessel (``Columns``);
+``hull`` is any object whose k_fwd, k_rev, n_max_radps and shaft_tau_s are per-row arrays.
+"""
+
+import numpy as np
+
+from services.twin.columns import Columns
+from services.twin.thrust import RPM_PER_RADPS, shaft_lag_mean, thrust_n
+
+
+def shaft_columns(capacity: int = 1) -> Columns:
+    """The command in force (rad/s), the shafts' speed at their clock t, and the thrust
+    integral (N s) over the time (s) since the last fix."""
+    return Columns(
+        capacity,
+        n_cmd=(0.0, float, 2), commanded=(False, bool), speed=(0.0, float, 2), t=(-np.inf, float),
+        thrust_sum=(0.0, float, 2), thrust_time=(0.0, float),
+    )  # fmt: skip
+
+
+def advance(cols: Columns, rows: np.ndarray, t_s: np.ndarray, hull) -> None:
+    """Run the shafts of ``rows`` (distinct) under their command up to t_s, integrating the thrust."""
+    moves = cols.commanded[rows] & (t_s > cols.t[rows])
+    if not moves.any():
+        return
+    rows, t_s = rows[moves], t_s[moves]
+    dt = t_s - cols.t[rows]
+    k_fwd, k_rev, tau = (hull.k_fwd[moves, None], hull.k_rev[moves, None], hull.shaft_tau_s[moves, None])
+    n_mean, cols.speed[rows] = shaft_lag_mean(cols.speed[rows], cols.n_cmd[rows], dt[:, None], tau)
+    cols.thrust_sum[rows] += dt[:, None] * thrust_n(n_mean, k_fwd, k_rev)
+    cols.thrust_time[rows] += dt
+    cols.t[rows] = t_s
+
+
+def set_command(cols: Columns, rows: np.ndarray, t_s: np.ndarray, rpm: np.ndarray, hull) -> None:
+    """Commands (port, stbd rpm), one per row, in force from t_s on."""
+    n_max = hull.n_max_radps[:, None]
+    n_cmd = np.clip(rpm / RPM_PER_RADPS, -n_max, n_max)
+    first = ~cols.commanded[rows]  # the first command we hear of: take the shafts as settled on it
+    cols.speed[rows[first]], cols.t[rows[first]] = n_cmd[first], t_s[first]
+    advance(cols, rows, t_s, hull)
+    cols.n_cmd[rows], cols.commanded[rows] = n_cmd, True
+
+
+def take_mean_thrust(cols: Columns, rows: np.ndarray, t_s: np.ndarray, hull) -> np.ndarray:
+    """u for the steps that end at t_s: the mean thrust (port, stbd) since each row's last fix
+    (the thrust now when no time has passed on the shafts' clock); the integral starts over."""
+    advance(cols, rows, t_s, hull)
+    time_s = cols.thrust_time[rows]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = cols.thrust_sum[rows] / time_s[:, None]
+    now = thrust_n(cols.speed[rows], hull.k_fwd[:, None], hull.k_rev[:, None])
+    cols.thrust_sum[rows], cols.thrust_time[rows] = 0.0, 0.0
+    return np.where((time_s > 0.0)[:, None], mean, now)
+
+
+def restart_clock(cols: Columns, rows: np.ndarray, t_s: np.ndarray) -> None:
+    """The vessel's clock moved back: the shafts' clock starts over at t_s, the integral empty."""
+    cols.t[rows], cols.thrust_sum[rows], cols.thrust_time[rows] = t_s, 0.0, 0.0
