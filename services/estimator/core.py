@@ -12,6 +12,7 @@ is judged meanwhile (hull "learning", nothing excited), then the hull is fitted 
 frozen (hull "learned") and the vessel's twin restarts on it.
 """
 
+import bisect
 import collections
 import logging
 import math
@@ -32,7 +33,8 @@ from services.twin.twin import STATUSES, FedFixes, TwinConfig
 RATE_WINDOW_S = 10.0
 MAX_AHEAD_OF_WALL_S = 86400.0  # replays run ahead of the wall clock, but not by a day
 EVICT_AFTER_S = 3600.0  # wall seconds without an accepted fix before a vessel is forgotten
-ROUTES_MAX = 100_000  # keys whose owner is remembered (forgotten all at once beyond that)
+ROUTES_MAX = 100_000
+SWEEP_S = 1.0  # wall seconds between looks at every vessel (eviction, health for rejections alone)  # keys whose owner is remembered (forgotten all at once beyond that)
 
 log = logging.getLogger("propwatch.estimator")
 
@@ -98,6 +100,7 @@ class EstimatorCore:
         self._queue: list[tuple] = []  # (t_s, 0 for a command | 1 for a fix, vessel, message, arrival wall s)
         self.processed_fixes = 0
         self._routes: dict[str, str | None] = {}  # key -> its vessel if we own it, else None
+        self._swept_wall_s = -math.inf
 
     # --- membership -------------------------------------------------------------------
     def owns(self, vessel: str) -> bool:
@@ -253,11 +256,17 @@ class EstimatorCore:
         for commands, fixes in rounds:
             self._apply_commands(commands)
             self._step_fixes(fixes, out, health_due)
-        for vessel, state in list(self.vessels.items()):
-            if state.last_fix_wall_s is not None and wall_s - state.last_fix_wall_s > self.evict_after_s:
-                self._forget(vessel)  # silent for long: its memory goes, a return starts over
-                continue
-            if vessel in health_due or (state.dirty and wall_s - state.last_health_wall_s >= self.health_period_s):
+        swept = set()
+        if wall_s - self._swept_wall_s >= SWEEP_S:  # every vessel, not every step: at fleet
+            self._swept_wall_s = wall_s  # rates a step holds a few ms of fixes
+            for vessel, state in list(self.vessels.items()):
+                if state.last_fix_wall_s is not None and wall_s - state.last_fix_wall_s > self.evict_after_s:
+                    self._forget(vessel)  # silent for long: its memory goes, a return starts over
+                elif state.dirty and wall_s - state.last_health_wall_s >= self.health_period_s:
+                    swept.add(vessel)
+        for vessel in health_due | swept:
+            if vessel in self.vessels:
+                state = self.vessels[vessel]
                 out.append((vessel, self.health_message(vessel, wall_s)))
                 state.dirty, state.last_health_wall_s = False, wall_s
         return out
@@ -366,12 +375,13 @@ class EstimatorCore:
     def health_message(self, vessel: str, wall_s: float | None) -> VesselHealth:
         state = self.vessels[vessel]
         twin = self.fleet.twins.get(vessel)
-        rejected = collections.Counter(state.rejected)
-        if twin is not None:
-            rejected.update(twin.rejections)
+        rejected = dict(state.rejected)
+        for reason, count in twin.rejections.items() if twin is not None else ():
+            rejected[reason] = rejected.get(reason, 0) + count
         times = state.fix_times  # the last 64 fixes: at 5 Hz the whole window
-        recent = [t for t in times if t >= times[-1] - RATE_WINDOW_S] if times else []
-        rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
+        first = bisect.bisect_left(times, times[-1] - RATE_WINDOW_S) if times else 0
+        span = times[-1] - times[first] if times else 0.0
+        rate = (len(times) - 1 - first) / span if span > 0.0 else 0.0
         age = None if state.last_fix_wall_s is None or wall_s is None else max(0.0, wall_s - state.last_fix_wall_s)
         return VesselHealth(
             t_s=state.t_s if state.t_s is not None else 0.0,
@@ -382,7 +392,7 @@ class EstimatorCore:
             model=state.model,  # type: ignore[arg-type]
             hull=state.hull,  # type: ignore[arg-type]
             resets=state.resets_before + (twin.resets if twin is not None else 0),
-            rejected=dict(rejected),
+            rejected=rejected,
             worker=self.worker,
         )
 

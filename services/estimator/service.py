@@ -28,6 +28,7 @@ log = logging.getLogger("propwatch.estimator")
 
 MEMBERSHIP_SETTLE_S = 0.5  # hear the other workers before claiming any vessel
 BATCH = 5000  # samples per channel per step: large enough to batch, small enough to answer queries soon
+BATCH_S = 0.005  # wall seconds a step's samples gather (at 10 000 fixes/s: 50 fixes and their commands)
 
 
 @functools.lru_cache(maxsize=65536)
@@ -45,8 +46,10 @@ def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: float = 0.01, encoding: str = JSON, keys: str = "fleet/*") -> None:
-    """``keys`` narrows the vessels this worker listens to (e.g. fleet/site-a-*), a key
+def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: float = 0.01, encoding: str = JSON,
+                  keys: str = "fleet/*", batch_s: float = BATCH_S) -> None:  # fmt: skip
+    """While samples flow, a step runs at most every ``batch_s``: each call into the twin costs
+    about the same for one fix as for hundreds, so a step must hold a batch. ``keys`` narrows the vessels this worker listens to (e.g. fleet/site-a-*), a key
     expression for fleet/<v>; ownership among the workers still decides who judges which."""
     if not keys.startswith("fleet/") or keys.count("/") != 1:
         raise ValueError(f"--keys must be a key expression for fleet/<vessel>, e.g. fleet/*, got {keys!r}")
@@ -64,7 +67,7 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
     log.info("estimator %s up", core.worker)
     try:
         while not stop.is_set():
-            busy = False
+            busy, started = False, time.monotonic()
             for query in drain(stats):
                 with query:  # answered here, between steps: a query waits at most one step
                     reply = core.stats(time.time(), time.process_time(), rss_mb())
@@ -90,8 +93,7 @@ def run_estimator(session: zenoh.Session, core: EstimatorCore, stop, poll_s: flo
             for vessel, message in core.step(time.time()):
                 topic = "fault" if isinstance(message, FaultEstimate) else "health"
                 session.put(_key(vessel, topic), encode(message, encoding), encoding=wire)
-            if not busy:
-                stop.wait(poll_s)
+            stop.wait(max(0.0, (batch_s if busy else poll_s) - (time.monotonic() - started)))
     finally:
         token.undeclare()
         for sub in (gnss, commands, faults, members, stats):

@@ -9,6 +9,7 @@ vessel's state is one row of the group's columns (``services.twin.columns``). ``
 vessel's view of a group: its own, or a ``Fleet``'s.
 """
 
+import functools
 import math
 import numbers
 from collections import Counter
@@ -145,6 +146,7 @@ class FedFixes:
         )  # fmt: skip
 
 
+@functools.lru_cache(maxsize=1024)
 def group_key(config: TwinConfig) -> TwinConfig:
     """What vessels must share to run in one group: all of the config but hull and origin,
     which are per vessel."""
