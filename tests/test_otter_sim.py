@@ -12,7 +12,7 @@ from services.twin.otter_params import OtterParams, OtterPlantParams, params_fro
 from services.twin.otter_plant import Current, derivatives, rk4_step
 from services.twin.scenarios import Fault, losses_at, parse_fault, s_turn_path, straight_path, waypoints_from_csv
 from services.twin.simulator import GnssModel, SimConfig, simulate
-from services.twin.thrust import RPM_PER_RADPS, allocate, shaft_lag_mean, shaft_speed_for_thrust, thrust_n
+from services.twin.thrust import RPM_PER_RADPS, allocate, mean_thrust_under_lag, shaft_speed_for_thrust, thrust_n
 
 BOOK = OtterParams()
 PLANT = OtterPlantParams()
@@ -30,11 +30,14 @@ def test_thrust_law_forward_reverse_and_its_inverse():
     assert BOOK.n_max_radps * RPM_PER_RADPS == pytest.approx(993, abs=1)
 
 
-def test_shaft_lag_mean_is_the_mean_of_the_exponential():
-    t = np.linspace(0.0, 0.2, 200001)
-    n = 80.0 + (20.0 - 80.0) * np.exp(-t / 0.1)
-    mean, end = shaft_lag_mean(20.0, 80.0, 0.2, 0.1)
-    assert mean == pytest.approx(np.trapezoid(n, t) / 0.2, rel=1e-9)
+@pytest.mark.parametrize(("n0", "n_cmd"), [(20.0, 80.0), (80.0, 20.0), (-30.0, 60.0), (60.0, -30.0), (0.0, -50.0), (50.0, 0.0), (-10.0, 90.0)])
+def test_the_mean_thrust_under_the_shaft_lag_is_the_integral_of_the_thrust(n0, n_cmd):
+    """Forward, slowing, reversing either way (the shaft crosses zero inside the interval, or
+    after it: -10 -> 90 crosses at 0.01 s, 60 -> -30 at 0.11 s), from and to a standstill."""
+    t = np.linspace(0.0, 0.2, 400_001)
+    n = n_cmd + (n0 - n_cmd) * np.exp(-t / 0.1)
+    mean, end = mean_thrust_under_lag(n0, n_cmd, 0.2, 0.1, BOOK.k_fwd, BOOK.k_rev)
+    assert mean == pytest.approx(np.trapezoid(thrust_n(n, BOOK.k_fwd, BOOK.k_rev), t) / 0.2, rel=1e-8, abs=1e-12)
     assert end == pytest.approx(n[-1], rel=1e-12)
 
 

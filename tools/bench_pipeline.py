@@ -18,6 +18,9 @@ subscriber on fleet/*/fault in this process. Prints one JSON object:
   receiver processes that only count (the denominator); ratio_to_raw: processed fixes over the
   raw fixes per second (each fix travels with one command in both);
 - worker_cpu_s, rss_mb (per worker), rss_per_vessel_kb: resident growth from the idle worker;
+  worker_cpu_us_per_fix: the workers' CPU (all their threads, Zenoh's too) per processed fix, so
+  1e6 / it is what one worker would take on a core of its own (here the publishers, the router
+  and the measuring subscriber share the same cores);
 - with N >= 2: shares (each worker's part of the processed fixes), duplicates (fixes estimated
   by two workers; needs --estimate-every-fix), and a take-over: another burst of load, one
   worker killed (or frozen: SIGSTOP, which only the lease reveals) after 1 s, and takeover_s,
@@ -282,6 +285,8 @@ def run(args) -> dict:
             result["refused_fixes"] = sum(x.fixes_refused for x in final.values())
             result["ratio_to_raw"] = round(result["processed_fixes_per_s"] / (result["raw_zenoh_msgs_per_s"] / 2), 5) if result["raw_zenoh_msgs_per_s"] else None
             result["worker_cpu_s"] = {w: round(x.cpu_s - idle[w].cpu_s, 2) for w, x in final.items()}
+            cpu_s = sum(x.cpu_s - idle[w].cpu_s for w, x in final.items())  # the capacity of a core of its own:
+            result["worker_cpu_us_per_fix"] = round(1e6 * cpu_s / max(1, processed(final) - processed(idle)), 1)
             result["rss_mb"] = {w: round(x.rss_mb, 1) for w, x in final.items()}
             grown = sum(final[w].rss_mb - idle[w].rss_mb for w in final)
             result["rss_per_vessel_kb"] = round(1024 * grown / args.vessels, 2)

@@ -10,7 +10,7 @@ message older than the shafts' clock moves nothing. State is one row per vessel 
 import numpy as np
 
 from services.twin.columns import Columns
-from services.twin.thrust import RPM_PER_RADPS, shaft_lag_mean, thrust_n
+from services.twin.thrust import RPM_PER_RADPS, mean_thrust_under_lag, thrust_n
 
 
 def shaft_columns(capacity: int = 1) -> Columns:
@@ -31,8 +31,8 @@ def advance(cols: Columns, rows: np.ndarray, t_s: np.ndarray, hull) -> None:
     rows, t_s = rows[moves], t_s[moves]
     dt = t_s - cols.t[rows]
     k_fwd, k_rev, tau = (hull.k_fwd[moves, None], hull.k_rev[moves, None], hull.shaft_tau_s[moves, None])
-    n_mean, cols.speed[rows] = shaft_lag_mean(cols.speed[rows], cols.n_cmd[rows], dt[:, None], tau)
-    cols.thrust_sum[rows] += dt[:, None] * thrust_n(n_mean, k_fwd, k_rev)
+    thrust, cols.speed[rows] = mean_thrust_under_lag(cols.speed[rows], cols.n_cmd[rows], dt[:, None], tau, k_fwd, k_rev)
+    cols.thrust_sum[rows] += dt[:, None] * thrust
     cols.thrust_time[rows] += dt
     cols.t[rows] = t_s
 

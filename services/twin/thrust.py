@@ -21,12 +21,26 @@ def shaft_speed_for_thrust(thrust, k_fwd: float, k_rev: float, n_max_radps: floa
     return np.clip(np.sign(thrust) * np.sqrt(np.abs(thrust) / k), -n_max_radps, n_max_radps)
 
 
-def shaft_lag_mean(n_radps, n_cmd_radps, dt_s, tau_s: float):
-    """(mean shaft speed over dt, shaft speed at the end) for a command held over dt:
-    n(t) = n_cmd + (n0 - n_cmd) e^(-t/tau), whose mean is n_cmd + (n0 - n_cmd) tau/dt (1 - e^(-dt/tau))."""
-    decay = 1.0 - np.exp(-np.asarray(dt_s) / tau_s)
-    mean = n_cmd_radps + (n_radps - n_cmd_radps) * tau_s / dt_s * decay
-    return mean, n_radps + decay * (n_cmd_radps - n_radps)
+def _integral_n2(n_end, d, tau_s, a_s, b_s):
+    """The integral over [a, b] of n(s)^2 for n(s) = n_end + d e^(-s/tau)."""
+    ea, eb = np.exp(-a_s / tau_s), np.exp(-b_s / tau_s)
+    return n_end**2 * (b_s - a_s) + 2.0 * n_end * d * tau_s * (ea - eb) + 0.5 * d**2 * tau_s * (ea**2 - eb**2)
+
+
+def mean_thrust_under_lag(n_radps, n_cmd_radps, dt_s, tau_s, k_fwd, k_rev):
+    """(mean thrust over dt, shaft speed at the end) for a command held over dt: the exact mean
+    of k n|n| along n(t) = n_cmd + (n0 - n_cmd) e^(-t/tau), not the thrust of the mean speed
+    (thrust is quadratic: that would miss ~3 % in a step from 400 to 900 rpm over 0.3 s). A
+    shaft that reverses is integrated in two pieces, before and after it crosses zero at
+    t* = tau ln((n_cmd - n0) / n_cmd)."""
+    n0, n1 = np.asarray(n_radps, dtype=float), np.asarray(n_cmd_radps, dtype=float)
+    d = n0 - n1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        crossing = tau_s * np.log((n1 - n0) / n1)
+    split = np.where(n0 * n1 < 0.0, np.minimum(crossing, dt_s), np.where(n0 == 0.0, 0.0, dt_s))
+    before = np.where(n0 >= 0.0, k_fwd, -k_rev) * _integral_n2(n1, d, tau_s, 0.0, split)
+    after = np.where(n1 >= 0.0, k_fwd, -k_rev) * _integral_n2(n1, d, tau_s, split, dt_s)
+    return (before + after) / dt_s, n1 + d * np.exp(-dt_s / tau_s)
 
 
 def allocate(surge_force_n, yaw_moment_nm, lever_m: float):

@@ -1,0 +1,97 @@
+"""Per-vessel state as columns: rows stay apart, and many rows in one call equal each alone."""
+
+import math
+
+import numpy as np
+import pytest
+
+from services.twin.columns import Columns
+from services.twin.inputs import GnssInputEstimator, InputConfig, input_columns, update_inputs
+from services.twin.otter_params import OtterParams
+from services.twin.shafts import set_command, shaft_columns, take_mean_thrust
+from services.twin.thrust import RPM_PER_RADPS, thrust_n
+from services.twin.twin import HULL_FIELDS
+
+
+def test_columns_grow_with_defaults_and_clear_rows():
+    cols = Columns(2, t=(np.nan, float), speed=(0.0, float, 2), n=(0, np.int64))
+    cols.t[:] = [1.0, 2.0]
+    cols.speed[1] = [3.0, 4.0]
+    cols.grow(5)
+    assert cols.capacity == 5 and cols.speed.shape == (5, 2)
+    assert cols.t[:2].tolist() == [1.0, 2.0] and np.isnan(cols.t[2:]).all()
+    cols.clear([1])
+    assert math.isnan(cols.t[1]) and cols.speed[1].tolist() == [0.0, 0.0] and cols.t[0] == 1.0
+    cols.grow(3)  # never shrinks
+    assert cols.capacity == 5
+
+
+def fix_streams(rows: int, fixes: int, seed: int):
+    """Per row, fixes with jittered gaps (some past max_gap_s), stops below the COG speed floor
+    and courses across north; (t, sog, cog_rad), each (fixes, rows)."""
+    rng = np.random.default_rng(seed)
+    gaps = rng.choice([0.2, 0.2, 0.2, 0.05, 1.0, 7.0], size=(fixes, rows)) * rng.uniform(0.8, 1.2, (fixes, rows))
+    t = np.cumsum(gaps, axis=0)
+    sog = np.where(rng.random((fixes, rows)) < 0.15, 0.05, rng.uniform(0.5, 3.0, (fixes, rows)))
+    cog = np.mod(np.cumsum(rng.normal(0.0, 0.4, (fixes, rows)), axis=0), 2 * np.pi)
+    return t, sog, cog
+
+
+def test_many_vessels_inputs_in_one_call_equal_each_vessel_alone():
+    cfg, rows = InputConfig(), 40
+    t, sog, cog = fix_streams(rows, 200, seed=3)
+    cols, alone = input_columns(rows), [GnssInputEstimator(cfg) for _ in range(rows)]
+    every = np.arange(rows)
+    for k in range(len(t)):
+        a, r, course, low, restarted = update_inputs(cols, every, t[k], sog[k], cog[k], cfg)
+        for i in range(rows):
+            ref = alone[i].update(t[k, i], sog[k, i], cog[k, i])
+            assert (a[i], r[i], course[i]) == pytest.approx((ref.a_mps2, ref.r_radps, ref.course_rad), abs=1e-12)
+            assert (low[i], restarted[i]) == (ref.low_speed, ref.restarted)
+
+
+def test_a_subset_of_rows_steps_and_the_others_keep_their_history():
+    cfg = InputConfig()
+    cols = input_columns(3)
+    for k in range(3):
+        update_inputs(cols, np.arange(3), np.full(3, 0.2 * k), np.full(3, 1.0 + 0.1 * k), np.zeros(3), cfg)
+    before = cols.t[1].copy()
+    update_inputs(cols, np.array([0, 2]), np.full(2, 0.6), np.full(2, 1.3), np.zeros(2), cfg)
+    assert cols.t[1].tolist() == before.tolist() and cols.t[0, 2] == 0.6 == cols.t[2, 2]
+
+
+def hulls(*params: OtterParams):
+    from types import SimpleNamespace
+
+    rows = np.array([[getattr(p, f) for f in HULL_FIELDS] for p in params])
+    return SimpleNamespace(**dict(zip(HULL_FIELDS, rows.T)))
+
+
+def test_the_mean_thrust_under_a_step_command_is_the_exact_integral_per_row():
+    """Shafts settled at 400 rpm are commanded 900 rpm at t = 1 s; the mean thrust over
+    [1, 1.3] s against a fine numerical integral of T(n(t)), on two hulls at once."""
+    light, heavy = OtterParams(), OtterParams(k_fwd=0.02, shaft_tau_s=0.3)
+    hull, rows = hulls(light, heavy), np.arange(2)
+    cols = shaft_columns(2)
+    set_command(cols, rows, np.array([0.0, 0.0]), np.full((2, 2), 400.0), hull)
+    take_mean_thrust(cols, rows, np.array([1.0, 1.0]), hull)  # the fix at 1 s: steady so far
+    set_command(cols, rows, np.array([1.0, 1.0]), np.array([[900.0, 400.0], [900.0, 400.0]]), hull)
+    u = take_mean_thrust(cols, rows, np.array([1.3, 1.3]), hull)
+    for row, params in enumerate((light, heavy)):
+        s = np.linspace(0.0, 0.3, 300_001)
+        n0, n1 = 400.0 / RPM_PER_RADPS, 900.0 / RPM_PER_RADPS
+        n = n1 + (n0 - n1) * np.exp(-s / params.shaft_tau_s)
+        exact = np.trapezoid(thrust_n(n, params.k_fwd, params.k_rev), s) / 0.3
+        assert u[row, 0] == pytest.approx(exact, rel=1e-8)
+        assert u[row, 1] == pytest.approx(thrust_n(n0, params.k_fwd, params.k_rev), rel=1e-12)  # stbd held
+
+
+def test_a_message_older_than_the_shafts_clock_moves_nothing():
+    hull, rows = hulls(OtterParams()), np.arange(1)
+    cols = shaft_columns(1)
+    set_command(cols, rows, np.array([2.0]), np.full((1, 2), 600.0), hull)
+    take_mean_thrust(cols, rows, np.array([3.0]), hull)
+    speed = cols.speed.copy()
+    set_command(cols, rows, np.array([2.5]), np.full((1, 2), 0.0), hull)  # late: in force from now on
+    assert cols.speed.tolist() == speed.tolist() and cols.t[0] == 3.0
+    assert cols.n_cmd[0].tolist() == [0.0, 0.0]
