@@ -163,3 +163,20 @@ def test_estimates_per_fix_bring_health_once_a_vessel_second_unless_asked(health
         kinds.update(type(message).__name__ for _, message in core.step(0.2 * k))
     assert kinds["FaultEstimate"] == 50  # one per fix
     assert kinds["VesselHealth"] in expected_health  # 0.2 s: not every fix (t + 0.2 rounds past the next fix now and then)
+
+
+def test_health_reports_the_fix_rate_and_the_link_latency():
+    """5 Hz for 12 s, then 1 Hz: the rate of the fixes so far, then of each closed 10 s window;
+    latency from the latest accepted fix's arrival (wall) after its receiver time."""
+    core = EstimatorCore("a")
+
+    def health_at(t, wall):
+        put_fix(core, "v1", t, wall=wall)
+        return [m for _, m in core.step(wall) if not isinstance(m, FaultEstimate)]
+
+    rates = [h.link.fix_rate_hz for k in range(60) for h in health_at(0.2 * k, 0.2 * k + 0.05)]
+    assert rates[0] == 0.0 and rates[-1] == pytest.approx(5.0)  # one fix: no rate yet
+    [late] = health_at(12.0, 13.5)
+    assert late.link.latency_s == pytest.approx(1.5)
+    slow = [h.link.fix_rate_hz for t in range(13, 40) for h in health_at(float(t), t + 0.1)]
+    assert slow[-1] == pytest.approx(1.0)

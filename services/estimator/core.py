@@ -12,7 +12,6 @@ is judged meanwhile (hull "learning", nothing excited), then the hull is fitted 
 frozen (hull "learned") and the vessel's twin restarts on it.
 """
 
-import bisect
 import collections
 import logging
 import math
@@ -39,7 +38,7 @@ SWEEP_S = 1.0  # wall seconds between looks at every vessel (eviction, health fo
 log = logging.getLogger("propwatch.estimator")
 
 
-@dataclass
+@dataclass(slots=True)
 class VesselState:
     model: str = "kinematic"
     hull: str = "book"
@@ -48,7 +47,9 @@ class VesselState:
     last_seq: int | None = None
     lost_by_seq: int = 0
     last_fix_wall_s: float | None = None
-    fix_times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))  # for the rate
+    window_start_s: float | None = None  # the fix rate: fixes counted over windows of RATE_WINDOW_S
+    window_fixes: int = 0
+    rate_hz: float | None = None  # over the last window that closed
     last_fix: GnssFix | None = None  # the latest accepted (its receiver quality goes into health)
     next_publish_s: float = -math.inf
     next_health_s: float = -math.inf
@@ -62,6 +63,18 @@ class VesselState:
 
 
 _by_time_commands_first = operator.itemgetter(0, 1)
+
+
+def _count_fix(state: VesselState, t_s: float) -> None:
+    """The fix rate without a per-fix record: fixes in [start, t) over t - start, once t is a
+    window past the start (a clock that moved back starts over)."""
+    start = state.window_start_s
+    if start is None or t_s < start:
+        state.window_start_s, state.window_fixes, state.rate_hz = t_s, 0, None
+    elif t_s - start >= RATE_WINDOW_S:
+        state.rate_hz = state.window_fixes / (t_s - start)
+        state.window_start_s, state.window_fixes = t_s, 0
+    state.window_fixes += 1
 
 
 def _count_seq(state: VesselState, seq: int) -> None:
@@ -313,7 +326,7 @@ class EstimatorCore:
                 if fix.seq is not None:
                     _count_seq(state, fix.seq)
                 state.t_s, state.status = t_s, STATUSES[status]
-                state.fix_times.append(t_s)
+                _count_fix(state, t_s)
                 if t_s >= state.next_publish_s:  # every period of vessel time, even in a burst
                     state.next_publish_s = t_s + self.publish_period_s
                     due.append((j, vessel))
@@ -378,10 +391,10 @@ class EstimatorCore:
         rejected = dict(state.rejected)
         for reason, count in twin.rejections.items() if twin is not None else ():
             rejected[reason] = rejected.get(reason, 0) + count
-        times = state.fix_times  # the last 64 fixes: at 5 Hz the whole window
-        first = bisect.bisect_left(times, times[-1] - RATE_WINDOW_S) if times else 0
-        span = times[-1] - times[first] if times else 0.0
-        rate = (len(times) - 1 - first) / span if span > 0.0 else 0.0
+        rate = state.rate_hz
+        if rate is None:  # no window closed yet: the fixes so far
+            span = state.t_s - state.window_start_s if state.t_s is not None else 0.0
+            rate = (state.window_fixes - 1) / span if span > 0.0 else 0.0
         age = None if state.last_fix_wall_s is None or wall_s is None else max(0.0, wall_s - state.last_fix_wall_s)
         return VesselHealth(
             t_s=state.t_s if state.t_s is not None else 0.0,
