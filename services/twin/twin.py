@@ -244,11 +244,12 @@ class TwinGroup:
             set_command(self.shafts, s[given], t[given], commands[0][ok][given], self._hull(s[given]))
         y = np.stack([north, east, sog_mps[ok], course], axis=1)
         started = ~cols.started[s] | restarted
-        self.bank.restart_state(s[started], y[started])
+        if started.any():
+            self.bank.restart_state(s[started], y[started])
         cols.started[s] = True
         cols.fixes_since_start[s] = np.where(started, 1, cols.fixes_since_start[s] + 1)
         cols.t_start[s] = np.where(started, t, cols.t_start[s])
-        dt = np.nan_to_num(t - cols.t_last[s], nan=0.0)
+        dt = t - cols.t_last[s]  # nan after no fix: only on a (re)start, which is not stepped
         cols.t_last[s] = t
         return self._finish(reasons, details, ok, s, t, y, u, dt, low_speed, started)
 
