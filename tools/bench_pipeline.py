@@ -14,6 +14,8 @@ subscriber on fleet/*/fault in this process. Prints one JSON object:
   that is what their seq gaps plus the tail would count; lost_by_seq is the workers' own gap count);
 - latency_ms {p50, p99, max}: fix put -> receipt of the FaultEstimate that includes it (its t_s
   is that fix's); with --estimate-every-fix every fix has one, otherwise one a vessel second;
+  latency_ms_steady: the same without each vessel's first estimate, which waits for the twins
+  the worker starts at the same moment (~90 us each: 2 000 vessels stall a step ~0.2 s);
 - raw_zenoh_msgs_per_s: the same payloads, publishers unpaced, into the same number of
   receiver processes that only count (the denominator); ratio_to_raw: processed fixes over the
   raw fixes per second (each fix travels with one command in both);
@@ -42,6 +44,7 @@ import zenoh
 from schemas.codec import JSON, MSGPACK, decode, encode
 from schemas.keys import WORKERS, all_vessels, vessel_key
 from schemas.messages import FaultEstimate, GnssFix, PropulsionCommand, WorkerStats
+from services.estimator.service import BATCH_S
 from services.runtime import drain, free_tcp_endpoint, zenoh_config
 
 COURSE_DEG, SPEED_MPS, RPM = 45.0, 1.5, 690.0  # a steady leg: nothing for the twin to refuse
@@ -94,12 +97,12 @@ def publish(endpoint, lease_s, first, vessels, rate_hz, ready, go, duration_s, s
     done.put((sent, time.time() - start_wall))
 
 
-def estimate(endpoint, lease_s, worker, publish_period_s, stop) -> None:
+def estimate(endpoint, lease_s, worker, publish_period_s, batch_s, stop) -> None:
     from services.estimator.core import EstimatorCore
     from services.estimator.service import run_estimator
 
     with zenoh.open(_config(endpoint, lease_s)) as session:
-        run_estimator(session, EstimatorCore(worker, publish_period_s=publish_period_s), stop)
+        run_estimator(session, EstimatorCore(worker, publish_period_s=publish_period_s), stop, batch_s=batch_s)
 
 
 def count_raw(endpoint, lease_s, stop, ready, done) -> None:
@@ -125,6 +128,7 @@ class Watch:
     def __init__(self, session: zenoh.Session) -> None:
         self.channel = session.declare_subscriber(all_vessels("fault"), zenoh.handlers.FifoChannel(1_000_000))
         self.latency_s: list[float] = []
+        self.steady_s: list[float] = []  # the same without each vessel's first estimate (its twin's start)
         self.by_fix: dict[tuple[str, int], set[str]] = {}  # (vessel, seq) -> workers that estimated it
         self.worker_of: dict[str, str] = {}  # vessel -> the worker of its latest estimate
         self.first_from: dict[tuple[str, str], float] = {}  # (vessel, worker) -> first receipt after mark
@@ -145,6 +149,8 @@ class Watch:
                 for sample in samples:
                     est = decode(sample.payload.to_bytes(), str(sample.encoding), FaultEstimate)
                     self.latency_s.append(now - est.t_s)
+                    if est.vessel in self.worker_of:
+                        self.steady_s.append(now - est.t_s)
                     self.worker_of[est.vessel] = est.worker
                     if est.seq is not None:
                         self.by_fix.setdefault((est.vessel, est.seq), set()).add(est.worker)
@@ -252,13 +258,13 @@ def run(args) -> dict:
     names = _vessels(args.vessels)
     period = 0.0 if args.estimate_every_fix else 1.0
     result: dict = {"vessels": args.vessels, "rate_hz": args.rate, "duration_s": args.duration, "workers": args.workers,
-                    "publishers": args.publishers, "estimate_every_fix": args.estimate_every_fix, "encoding": args.encoding,
+                    "publishers": args.publishers, "estimate_every_fix": args.estimate_every_fix, "encoding": args.encoding, "batch_ms": args.batch_ms,
                     "cpus": os.cpu_count(), "python": platform.python_version()}  # fmt: skip
     with zenoh.open(_config(endpoint, args.lease, mode="router")), zenoh.open(_config(endpoint, args.lease)) as session:
         result["raw_zenoh_msgs_per_s"] = round(measure_raw(ctx, endpoint, args, names))
         watch = Watch(session)
         stops = {f"w{k}": ctx.Event() for k in range(args.workers)}
-        workers = {w: ctx.Process(target=estimate, args=(endpoint, args.lease, w, period, stop)) for w, stop in stops.items()}
+        workers = {w: ctx.Process(target=estimate, args=(endpoint, args.lease, w, period, args.batch_ms / 1000.0, stop)) for w, stop in stops.items()}
         for p in workers.values():
             p.start()
         try:
@@ -292,6 +298,7 @@ def run(args) -> dict:
             result["rss_per_vessel_kb"] = round(1024 * grown / args.vessels, 2)
             with watch.lock:
                 result["latency_ms"] = _percentiles_ms(watch.latency_s)
+                result["latency_ms_steady"] = _percentiles_ms(watch.steady_s)
                 result["estimates"] = len(watch.latency_s)
                 result["duplicates"] = sum(len(ws) > 1 for ws in watch.by_fix.values()) if args.estimate_every_fix else None
             if args.workers > 1:
@@ -342,6 +349,7 @@ def main() -> None:
     parser.add_argument("--takeover", choices=("kill", "freeze"), default="kill", help="how one of two workers stops")
     parser.add_argument("--lease", type=float, default=10.0, help="Zenoh lease, s (the default of Zenoh)")
     parser.add_argument("--encoding", default=JSON, choices=(JSON, MSGPACK))
+    parser.add_argument("--batch-ms", type=float, default=1000.0 * BATCH_S, help="the workers' step interval while samples flow")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     args = parser.parse_args()
     result = run(args)

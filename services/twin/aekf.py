@@ -263,13 +263,12 @@ class AekfBank:
     def add(self, y0: np.ndarray, theta0: np.ndarray | None = None, hull: np.ndarray | None = None) -> int:
         """Start a vessel at its first measurement (xhat0 = y0 on the measured states), with its
         own model parameters (``hull``, the model's defaults when None)."""
-        free = np.flatnonzero(~self.active)
-        if len(free) == 0:
-            self._buf = np.concatenate([self._buf, np.zeros_like(self._buf)], axis=1)
-            self.active = np.concatenate([self.active, np.zeros_like(self.active)])
+        slot = int(np.argmin(self.active))  # the first free slot
+        if self.active[slot]:  # none: a quarter more, not double (doubling left 64 % spare at 10 000)
+            slot, extra = self._buf.shape[1], max(64, self._buf.shape[1] // 4)
+            self._buf = np.concatenate([self._buf, np.zeros((self._buf.shape[0], extra))], axis=1)
+            self.active = np.concatenate([self.active, np.zeros(extra, dtype=bool)])
             self._bind()
-            free = np.flatnonzero(~self.active)
-        slot = int(free[0])
         self.active[slot] = True
         self.reset(slot, y0, theta0)
         self.hull[slot] = self.model.default_params if hull is None else hull
