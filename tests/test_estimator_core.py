@@ -180,3 +180,22 @@ def test_health_reports_the_fix_rate_and_the_link_latency():
     assert late.link.latency_s == pytest.approx(1.5)
     slow = [h.link.fix_rate_hz for t in range(13, 40) for h in health_at(float(t), t + 0.1)]
     assert slow[-1] == pytest.approx(1.0)
+
+
+def test_a_sender_that_counts_again_from_zero_is_not_a_loss():
+    """An agent restarted mid-voyage numbers its fixes from 0 again: no loss then, and its gaps
+    are counted from there (before, the old highest seq hid every later gap)."""
+    core = EstimatorCore("a")
+
+    def fix(t, seq):
+        put = GnssFix(t_s=t, lat_deg=63.43 + 1e-5 * t, lon_deg=10.40, sog_mps=1.5, cog_deg=0.0, seq=seq)
+        core.ingest_fix("fleet/v1/gnss", encode(put, JSON), JSON, t)
+
+    for k in range(10):
+        fix(0.2 * k, 100 + k)
+    core.step(2.0)
+    for k, seq in enumerate((0, 1, 2, 5, 6)):  # restarted; then 3 and 4 lost
+        fix(3.0 + 0.2 * k, seq)
+    out = core.step(5.0)
+    health = [m for _, m in out if not isinstance(m, FaultEstimate)][-1]
+    assert health.link.lost_by_seq == 2 and health.link.fixes == 15

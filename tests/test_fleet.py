@@ -6,7 +6,7 @@ import pytest
 from services.twin.fleet import Fleet
 from services.twin.scenarios import parse_fault, s_turn_path, straight_path
 from services.twin.simulator import SimConfig, simulate
-from services.twin.twin import STATUSES, Twin, TwinConfig
+from services.twin.twin import STATUSES, FixRejected, Twin, TwinConfig
 
 OTTER = TwinConfig(model="otter")
 FIX = ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")
@@ -129,3 +129,58 @@ def test_many_vessels_grow_the_group_and_keep_their_rows():
     # each made the same two steps north of its own origin: no row saw another's
     assert fed.x[0, 0] > 1.0
     np.testing.assert_allclose(fed.x, np.broadcast_to(fed.x[0], fed.x.shape), rtol=1e-2, atol=1e-6)
+
+
+def junk_stream(rng, n):
+    """A vessel's fixes over n ticks, with the junk a receiver sends: NaN, positions and speeds
+    out of range, a repeated time, older times (25 in a row restart its clock), gaps > 5 s."""
+    t, lat, lon = 0.0, 60.0 + rng.uniform(-1, 1), 10.0 + rng.uniform(-1, 1)
+    for _ in range(n):
+        t += rng.choice([0.2, 0.2, 0.2, 0.0, -3.0, 6.0])
+        lat += rng.normal(0, 2e-6)
+        fix = {"t_s": t, "lat_deg": lat, "lon_deg": lon, "sog_mps": abs(rng.normal(1.5, 1.0)), "cog_deg": rng.uniform(0, 360)}
+        kind = rng.integers(12)
+        if kind == 0:
+            fix[rng.choice(FIX)] = float("nan")
+        elif kind == 1:
+            fix["lat_deg"] = 91.0
+        elif kind == 2:
+            fix["sog_mps"] = -1.0
+        yield fix
+
+
+@pytest.mark.parametrize("model", ["kinematic", "otter"])
+def test_a_batch_of_junk_is_refused_row_by_row_as_each_twin_alone_refuses_it(model):
+    rng, n_vessels, n_ticks = np.random.default_rng(7), 25, 120
+    fleet, alone = Fleet(), {}
+    vessels = [f"v{i}" for i in range(n_vessels)]
+    streams = {v: list(junk_stream(rng, n_ticks)) for v in vessels}
+    for v in vessels:
+        fleet.add(v, TwinConfig(model=model))
+        alone[v] = Twin(TwinConfig(model=model))
+    reasons = set()
+    for k in range(n_ticks):
+        if model == "otter" and k % 7 == 0:  # a command now and then, some of it junk
+            rpm = [float(rng.choice([600.0, 900.0, -300.0, 5000.0, np.inf])) for _ in vessels]
+            times = [streams[v][k]["t_s"] for v in vessels]
+            got = fleet.command(vessels, times, rpm, rpm)
+            for v, t, r, reason in zip(vessels, times, rpm, got):
+                try:
+                    alone[v].command(t, r, r)
+                    assert reason is None
+                except FixRejected as refused:
+                    assert reason == refused.reason
+        for v, result in feed(fleet, [(v, streams[v][k]) for v in vessels]):
+            try:
+                ref = alone[v].feed(**streams[v][k])
+            except FixRejected as refused:
+                assert result == refused.reason
+                reasons.add(result)
+                continue
+            assert not isinstance(result, str), result
+            # the vector and the float programs round apart, and junk commands drive theta far
+            assert result.theta == pytest.approx(ref.theta, rel=1e-9, abs=1e-12) and result.status == ref.status
+            assert result.state == pytest.approx(ref.state, rel=1e-9, abs=1e-9)
+    for v in vessels:
+        assert fleet.twins[v].rejections == alone[v].rejections
+    assert {"non_finite", "lat_out_of_range", "sog_out_of_range", "repeated_timestamp", "out_of_order"} <= reasons

@@ -78,10 +78,12 @@ def _count_fix(state: VesselState, t_s: float) -> None:
 
 
 def _count_seq(state: VesselState, seq: int) -> None:
-    """Link health from the seq of fixes the twin took (a refused one says nothing of the link)."""
+    """Link health from the seq of fixes the twin took (a refused one says nothing of the link).
+    The twin takes a vessel's fixes in time order, so a seq below the last one is a sender that
+    started counting again (an agent restarted): the count goes on from it."""
     if state.last_seq is not None and seq > state.last_seq + 1:
         state.lost_by_seq += seq - state.last_seq - 1
-    state.last_seq = seq if state.last_seq is None else max(seq, state.last_seq)
+    state.last_seq = seq
 
 
 def _latency_s(state: VesselState) -> float | None:
