@@ -103,6 +103,7 @@ class VesselHealth(msgspec.Struct, frozen=True, kw_only=True):
     hull: HullSource
     resets: int
     rejected: dict[str, int]  # counted by reason
+    clock_restarts: int = 0  # times 25 fixes in a row older than the last restarted its clock (the 25th is taken)
     worker: str = ""
 
 

@@ -573,7 +573,6 @@ def gnss_samples(draw):
     return out
 
 
-NOT_A_REFUSAL = {"clock_restart"}  # counted beside the refusals, but the fix it came with was taken
 COMMAND_REFUSALS = {"bad_command", "command_out_of_range", "command_time_ahead"}
 
 
@@ -605,7 +604,7 @@ def test_core_takes_or_counts_every_fix(samples, with_commands, step_every):
     assert set(reports) == set(sent)
     for vessel, report in reports.items():
         assert_on_the_wire(report)
-        refused = sum(n for reason, n in report.rejected.items() if reason not in NOT_A_REFUSAL | COMMAND_REFUSALS)
+        refused = sum(n for reason, n in report.rejected.items() if reason not in COMMAND_REFUSALS)
         assert report.link.fixes + refused == sent[vessel], report.rejected
 
 
@@ -644,7 +643,7 @@ def test_twin_feed_raises_only_fix_rejected_and_counts_every_one(data, model):
             assert rejected.reason and rejected.reason not in COMMAND_REFUSALS
             continue
         assert all_finite(estimate_values(estimate)), estimate
-    assert refused == sum(twin.rejections.values()) - sum(twin.rejections[r] for r in NOT_A_REFUSAL)
+    assert refused == sum(twin.rejections.values())
 
 
 def test_twin_refuses_a_subnormal_gap_rather_than_raise():

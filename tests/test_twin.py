@@ -153,7 +153,7 @@ def test_one_bogus_future_fix_does_not_lock_the_vessel_out():
             twin.feed(100.0 + 0.2 * k, 63.43 + 1e-6 * k, 10.40, 1.0, 0.0)
         except FixRejected:
             refused += 1
-    assert refused == 24 and twin.rejections["clock_restart"] == 1
+    assert refused == 24 and twin.clock_restarts == 1 and "clock_restart" not in twin.rejections
     assert twin.rejections["out_of_order"] == 24
 
 

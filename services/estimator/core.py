@@ -60,6 +60,7 @@ class VesselState:
     dirty: bool = False  # something to report (a rejection, say) since the last health
     last_health_wall_s: float = -math.inf
     resets_before: int = 0  # filter resets of twins this vessel had before its current one
+    clock_restarts_before: int = 0  # and clock restarts
 
 
 _by_time_commands_first = operator.itemgetter(0, 1)
@@ -223,6 +224,7 @@ class EstimatorCore:
             state = self.vessels[vessel]
             state.rejected.update(twin.rejections)
             state.resets_before += twin.resets
+            state.clock_restarts_before += twin.clock_restarts
             self.fleet.remove(vessel)
 
     def _ensure_twins(self, vessels: list[str]) -> None:
@@ -408,6 +410,7 @@ class EstimatorCore:
             hull=state.hull,  # type: ignore[arg-type]
             resets=state.resets_before + (twin.resets if twin is not None else 0),
             rejected=rejected,
+            clock_restarts=state.clock_restarts_before + (twin.clock_restarts if twin is not None else 0),
             worker=self.worker,
         )
 

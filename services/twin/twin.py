@@ -166,7 +166,7 @@ class TwinGroup:
         self.inputs, self.shafts = input_columns(), shaft_columns()
         self.cols = Columns(
             t_last=(np.nan, float), behind=(0, np.int64), started=(False, bool),
-            fixes_since_start=(0, np.int64), t_start=(-np.inf, float), resets=(0, np.int64),
+            fixes_since_start=(0, np.int64), t_start=(-np.inf, float), resets=(0, np.int64), clock_restarts=(0, np.int64),
             lat0=(np.nan, float), lon0=(np.nan, float), h0=(0.0, float), hull=(0.0, float, len(HULL_FIELDS)),
         )  # fmt: skip
         self._grow()
@@ -290,8 +290,7 @@ class TwinGroup:
         cols.behind[slots[passed]] = 0
         if restart.any():
             s = slots[restart]
-            for slot in s.tolist():
-                self.rejections[slot]["clock_restart"] += 1
+            cols.clock_restarts[s] += 1  # an event, not a refusal: this fix is taken
             self.inputs.clear(s)  # inputs and shafts start over; the filter restarts its state
             cols.t_last[s] = np.nan  # on this fix, and what it learned of the faults stays
             restart_clock(self.shafts, s, t_s[restart])
@@ -398,6 +397,10 @@ class Twin:
     @property
     def resets(self) -> int:
         return int(self.group.cols.resets[self.slot])
+
+    @property
+    def clock_restarts(self) -> int:
+        return int(self.group.cols.clock_restarts[self.slot])
 
     @property
     def origin(self) -> NedOrigin | None:
