@@ -184,3 +184,16 @@ def test_a_batch_of_junk_is_refused_row_by_row_as_each_twin_alone_refuses_it(mod
     for v in vessels:
         assert fleet.twins[v].rejections == alone[v].rejections
     assert {"non_finite", "lat_out_of_range", "sog_out_of_range", "repeated_timestamp", "out_of_order"} <= reasons
+
+
+def test_a_released_twin_cannot_touch_the_slot_another_vessel_now_has(logs):
+    fleet = Fleet()
+    old = fleet.add("a", TwinConfig())
+    fleet.remove("a")
+    new = fleet.add("b", TwinConfig())
+    assert new.slot == 0 and old.slot is None
+    with pytest.raises(ValueError, match="released"):
+        old.feed(**fix_kwargs(logs["b"], 0, commands=False))
+    with pytest.raises(ValueError, match="released"):
+        old.rejections
+    assert not new.rejections and new.feed(**fix_kwargs(logs["b"], 0, commands=False)).status == "warming_up"

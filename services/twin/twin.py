@@ -388,27 +388,36 @@ class Twin:
             raise ValueError("a shared group must run this twin's model and tuning")
         self.config, self.group, self.bank, self.model = config, group, group.bank, group.model
         self.slot: int | None = group.add(config.hull, config.origin, theta0)
-        self._rows = np.array([self.slot], dtype=np.intp)
+
+    def _row(self) -> int:
+        if self.slot is None:
+            raise ValueError("this twin was released: its slot may be another vessel's now")
+        return self.slot
+
+    def _rows(self) -> np.ndarray:
+        return np.array([self._row()], dtype=np.intp)
 
     @property
     def rejections(self) -> Counter:
-        return self.group.rejections[self.slot]
+        return self.group.rejections[self._row()]
 
     @property
     def resets(self) -> int:
-        return int(self.group.cols.resets[self.slot])
+        return int(self.group.cols.resets[self._row()])
 
     @property
     def clock_restarts(self) -> int:
-        return int(self.group.cols.clock_restarts[self.slot])
+        return int(self.group.cols.clock_restarts[self._row()])
 
     @property
     def origin(self) -> NedOrigin | None:
-        return self.group.origin(self.slot)
+        return self.group.origin(self._row())
 
     def release(self) -> None:
-        """Give the vessel's slot back to a shared group (the vessel moved to another worker)."""
-        self.group.remove(self.slot)
+        """Give the vessel's slot back to a shared group (the vessel moved to another worker);
+        the twin is done with (read its counts before)."""
+        self.group.remove(self._row())
+        self.slot = None
 
     def _refuse(self, reason: str, detail: str):
         self.rejections[reason] += 1
@@ -420,7 +429,7 @@ class Twin:
         if not _numbers((t_s, port_rpm_cmd, stbd_rpm_cmd)):
             self._refuse("bad_command", f"need numbers (t_s, port_rpm_cmd, stbd_rpm_cmd), got {(t_s, port_rpm_cmd, stbd_rpm_cmd)}")
         rpm = np.array([[port_rpm_cmd, stbd_rpm_cmd]], dtype=float)
-        reason = self.group.command(self._rows, np.array([t_s], dtype=float), rpm)[0]
+        reason = self.group.command(self._rows(), np.array([t_s], dtype=float), rpm)[0]
         if reason is not None:
             raise FixRejected(reason, f"command ({t_s}, {port_rpm_cmd}, {stbd_rpm_cmd})")
 
@@ -437,7 +446,7 @@ class Twin:
             self._refuse("bad_command", f"need finite (port_rpm_cmd, stbd_rpm_cmd), got {commands}")
         given = np.ones(1, bool)
         fed = self.group.feed(
-            self._rows, *(np.array([v], dtype=float) for v in values),
+            self._rows(), *(np.array([v], dtype=float) for v in values),
             inputs=None if inputs is None else (np.array([inputs], dtype=float), given),
             commands=None if commands is None else (np.array([commands], dtype=float), given),
         )  # fmt: skip
@@ -448,6 +457,6 @@ class Twin:
     def side_excitation(self) -> dict[str, float]:
         """Smoothed excitation per propeller: theta's own for the otter model; for the kinematic
         model both sides rest on both directions, so the weaker one."""
-        level = self.bank.excitation[self.slot]
+        level = self.bank.excitation[self._row()]
         per_side = level if self.group.otter else np.full(2, level.min())
         return dict(zip(SIDES, per_side.tolist()))
