@@ -24,6 +24,7 @@ import zenoh
 
 from bench_pipeline import DRAIN_S, _all_up, _config, _join_publishers, _start_publishers, _vessels, _wait, estimate, query_stats, stats_of
 from schemas.codec import JSON
+from services.estimator.service import BATCH_S
 from services.runtime import free_tcp_endpoint
 
 
@@ -43,7 +44,7 @@ def run(args) -> dict:
     samples: list[dict] = []
     with zenoh.open(_config(endpoint, args.lease, mode="router")), zenoh.open(_config(endpoint, args.lease)) as session:
         stop = ctx.Event()
-        worker = ctx.Process(target=estimate, args=(endpoint, args.lease, "soak", 1.0, stop))
+        worker = ctx.Process(target=estimate, args=(endpoint, args.lease, "soak", 1.0, BATCH_S, stop))
         worker.start()
         try:
             if not _wait(lambda: _all_up(query_stats(session), 1), 60.0):
