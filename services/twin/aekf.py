@@ -221,7 +221,7 @@ class AekfBank:
 
     def _compile(self) -> None:
         """Trace the recursion for this model and tuning into a straight-line program (once
-        per model and tuning: every Twin has a bank)."""
+        per model and tuning: every TwinGroup has a bank)."""
         key = (type(self.model), self.config)
         if key not in AekfBank._compiled:
             AekfBank._compiled[key] = self._trace()

@@ -13,7 +13,7 @@ import functools
 import math
 import numbers
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from types import SimpleNamespace
 from typing import Literal
 
