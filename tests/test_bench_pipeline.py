@@ -8,7 +8,7 @@ from pathlib import Path
 
 BENCH = Path(__file__).resolve().parents[1] / "tools" / "bench_pipeline.py"
 KEYS = {"offered_fixes_per_s", "processed_fixes_per_s", "lost_fixes", "latency_ms", "raw_zenoh_msgs_per_s",
-        "ratio_to_raw", "worker_cpu_s", "worker_cpu_us_per_fix", "rss_mb", "rss_per_vessel_kb"}  # fmt: skip
+        "ratio_to_raw", "worker_cpu_s", "worker_cpu_us_per_fix", "core_us_per_fix", "rss_mb", "rss_per_vessel_kb"}  # fmt: skip
 
 
 def bench(*args) -> dict:
@@ -30,4 +30,4 @@ def test_two_workers_share_the_fleet_lose_nothing_and_one_takes_over():
     latency = got["latency_ms"]
     assert 0 < latency["p50"] <= latency["p99"] <= latency["max"]
     assert got["moved_vessels"] > 0 and got["not_taken_over"] == 0 and got["takeover_s"] > 0
-    assert set(got["worker_cpu_s"]) == set(got["rss_mb"]) == {"w0", "w1"} and got["worker_cpu_us_per_fix"] > 0
+    assert set(got["worker_cpu_s"]) == set(got["rss_mb"]) == {"w0", "w1"} and got["worker_cpu_us_per_fix"] > 0 < got["core_us_per_fix"]

@@ -16,6 +16,8 @@ subscriber on fleet/*/fault in this process. Prints one JSON object:
   is that fix's); with --estimate-every-fix every fix has one, otherwise one a vessel second;
   latency_ms_steady: the same without each vessel's first estimate, which waits for the twins
   the worker starts at the same moment (~90 us each: 2 000 vessels stall a step ~0.2 s);
+- core_us_per_fix: the workers' logic alone, without Zenoh: the same messages fed to one
+  EstimatorCore in this process, a whole round of the fleet a step (the best case for batching);
 - raw_zenoh_msgs_per_s: the same payloads, publishers unpaced, into the same number of
   receiver processes that only count (the denominator); ratio_to_raw: processed fixes over the
   raw fixes per second (each fix travels with one command in both);
@@ -62,6 +64,38 @@ def _vessels(count: int) -> list[str]:
     return [f"b{i:05d}" for i in range(count)]
 
 
+def _leg(first: int, count: int):
+    """Vessels first.. on their steady leg: start latitudes, and degrees of latitude and of
+    longitude (each vessel's) a second."""
+    lat0 = [60.0 + (first + i) * 1e-3 for i in range(count)]
+    dlat = SPEED_MPS * math.cos(math.radians(COURSE_DEG)) / M_PER_DEG
+    dlon = [SPEED_MPS * math.sin(math.radians(COURSE_DEG)) / (M_PER_DEG * math.cos(math.radians(lat))) for lat in lat0]
+    return lat0, dlat, dlon
+
+
+def measure_core(args, names, rounds: int = 6) -> float:
+    """Microseconds a fix of the workers' logic alone: the same messages fed to one
+    EstimatorCore in this process, no Zenoh, a round (a command and a fix of every vessel) per
+    step; the first round, which starts the twins, is not counted."""
+    from services.estimator.core import EstimatorCore
+
+    core = EstimatorCore("direct", publish_period_s=0.0 if args.estimate_every_fix else 1.0)
+    lat0, dlat, dlon = _leg(0, len(names))
+    keys = [(vessel_key(v, "propulsion"), vessel_key(v, "gnss")) for v in names]
+    spent, period = 0.0, 1.0 / args.rate if args.rate > 0 else 0.2
+    for r in range(rounds):
+        t = 1000.0 + r * period
+        commands = [(kc, encode(PropulsionCommand(t_s=t - 1e-3, port_rpm_cmd=RPM, stbd_rpm_cmd=RPM, seq=r), args.encoding), args.encoding) for kc, _ in keys]
+        fixes = [(kf, encode(GnssFix(t_s=t, lat_deg=lat0[i] + dlat * r * period, lon_deg=10.0 + dlon[i] * r * period, sog_mps=SPEED_MPS,
+                                     cog_deg=COURSE_DEG, seq=r), args.encoding), args.encoding) for i, (_, kf) in enumerate(keys)]  # fmt: skip
+        start = time.perf_counter()
+        core.ingest_commands(commands, t)
+        core.ingest_fixes(fixes, t)
+        core.step(t)
+        spent += (time.perf_counter() - start) if r else 0.0
+    return 1e6 * spent / ((rounds - 1) * len(names))
+
+
 def publish(endpoint, lease_s, first, vessels, rate_hz, ready, go, duration_s, seq0, encoding, done) -> None:
     """Each vessel puts a command then a fix every 1/rate_hz s, vessel i at phase i/len of the
     period, from the wall time ``go`` brings; rate_hz 0: back to back, as fast as the process
@@ -71,9 +105,7 @@ def publish(endpoint, lease_s, first, vessels, rate_hz, ready, go, duration_s, s
         keys = [(zenoh.KeyExpr(vessel_key(v, "propulsion")), zenoh.KeyExpr(vessel_key(v, "gnss"))) for v in vessels]
         ready.set()
         start_wall = go.get()
-        lat0 = [60.0 + (first + i) * 1e-3 for i in range(len(vessels))]
-        dlat = SPEED_MPS * math.cos(math.radians(COURSE_DEG)) / M_PER_DEG
-        dlon = [SPEED_MPS * math.sin(math.radians(COURSE_DEG)) / (M_PER_DEG * math.cos(math.radians(lat))) for lat in lat0]
+        lat0, dlat, dlon = _leg(first, len(vessels))
         slot_s = 1.0 / (rate_hz * len(vessels)) if rate_hz > 0 else 0.0
         while time.time() < start_wall:
             time.sleep(0.001)
@@ -260,6 +292,7 @@ def run(args) -> dict:
     result: dict = {"vessels": args.vessels, "rate_hz": args.rate, "duration_s": args.duration, "workers": args.workers,
                     "publishers": args.publishers, "estimate_every_fix": args.estimate_every_fix, "encoding": args.encoding, "batch_ms": args.batch_ms,
                     "cpus": os.cpu_count(), "python": platform.python_version()}  # fmt: skip
+    result["core_us_per_fix"] = round(measure_core(args, names), 1)
     with zenoh.open(_config(endpoint, args.lease, mode="router")), zenoh.open(_config(endpoint, args.lease)) as session:
         result["raw_zenoh_msgs_per_s"] = round(measure_raw(ctx, endpoint, args, names))
         watch = Watch(session)
