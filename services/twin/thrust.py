@@ -21,10 +21,10 @@ def shaft_speed_for_thrust(thrust, k_fwd: float, k_rev: float, n_max_radps: floa
     return np.clip(np.sign(thrust) * np.sqrt(np.abs(thrust) / k), -n_max_radps, n_max_radps)
 
 
-def _integral_n2(n_end, d, tau_s, a_s, b_s):
-    """The integral over [a, b] of n(s)^2 for n(s) = n_end + d e^(-s/tau)."""
-    ea, eb = np.exp(-a_s / tau_s), np.exp(-b_s / tau_s)
-    return n_end**2 * (b_s - a_s) + 2.0 * n_end * d * tau_s * (ea - eb) + 0.5 * d**2 * tau_s * (ea**2 - eb**2)
+def _integral_n2(n_end, d, tau_s, a_s, b_s, e_a, e_b):
+    """The integral over [a, b] of n(s)^2 for n(s) = n_end + d e^(-s/tau); e_a = e^(-a/tau),
+    e_b = e^(-b/tau)."""
+    return n_end**2 * (b_s - a_s) + 2.0 * n_end * d * tau_s * (e_a - e_b) + 0.5 * d**2 * tau_s * (e_a**2 - e_b**2)
 
 
 def mean_thrust_under_lag(n_radps, n_cmd_radps, dt_s, tau_s, k_fwd, k_rev):
@@ -32,15 +32,19 @@ def mean_thrust_under_lag(n_radps, n_cmd_radps, dt_s, tau_s, k_fwd, k_rev):
     of k n|n| along n(t) = n_cmd + (n0 - n_cmd) e^(-t/tau), not the thrust of the mean speed
     (thrust is quadratic: that would miss ~3 % in a step from 400 to 900 rpm over 0.3 s). A
     shaft that reverses is integrated in two pieces, before and after it crosses zero at
-    t* = tau ln((n_cmd - n0) / n_cmd)."""
+    t* = tau ln((n_cmd - n0) / n_cmd), where e^(-t*/tau) = n_cmd / (n_cmd - n0)."""
     n0, n1 = np.asarray(n_radps, dtype=float), np.asarray(n_cmd_radps, dtype=float)
-    d = n0 - n1
+    d, e_dt = n0 - n1, np.exp(-dt_s / tau_s)
     with np.errstate(divide="ignore", invalid="ignore"):
-        crossing = tau_s * np.log((n1 - n0) / n1)
-    split = np.where(n0 * n1 < 0.0, np.minimum(crossing, dt_s), np.where(n0 == 0.0, 0.0, dt_s))
-    before = np.where(n0 >= 0.0, k_fwd, -k_rev) * _integral_n2(n1, d, tau_s, 0.0, split)
-    after = np.where(n1 >= 0.0, k_fwd, -k_rev) * _integral_n2(n1, d, tau_s, split, dt_s)
-    return (before + after) / dt_s, n1 + d * np.exp(-dt_s / tau_s)
+        e_cross = n1 / (n1 - n0)  # used only where the shaft reverses
+    reverses = (n0 * n1 < 0.0) & (e_cross > e_dt)  # the crossing falls inside dt
+    # the split point and its exponential: the crossing, else all of dt in the first piece
+    # (all in the second when the shaft starts from a standstill)
+    split = np.where(reverses, -tau_s * np.log(np.where(reverses, e_cross, 1.0)), np.where(n0 == 0.0, 0.0, dt_s))
+    e_split = np.where(reverses, e_cross, np.where(n0 == 0.0, 1.0, e_dt))
+    before = np.where(n0 >= 0.0, k_fwd, -k_rev) * _integral_n2(n1, d, tau_s, 0.0, split, 1.0, e_split)
+    after = np.where(n1 >= 0.0, k_fwd, -k_rev) * _integral_n2(n1, d, tau_s, split, dt_s, e_split, e_dt)
+    return (before + after) / dt_s, n1 + d * e_dt
 
 
 def allocate(surge_force_n, yaw_moment_nm, lever_m: float):
