@@ -32,8 +32,8 @@ from services.twin.twin import STATUSES, FedFixes, TwinConfig
 RATE_WINDOW_S = 10.0
 MAX_AHEAD_OF_WALL_S = 86400.0  # replays run ahead of the wall clock, but not by a day
 EVICT_AFTER_S = 3600.0  # wall seconds without an accepted fix before a vessel is forgotten
-ROUTES_MAX = 100_000
-SWEEP_S = 1.0  # wall seconds between looks at every vessel (eviction, health for rejections alone)  # keys whose owner is remembered (forgotten all at once beyond that)
+ROUTES_MAX = 100_000  # keys whose owner is remembered (forgotten all at once beyond that)
+SWEEP_S = 1.0  # wall seconds between looks at every vessel (eviction, health for rejections alone)
 
 log = logging.getLogger("propwatch.estimator")
 
