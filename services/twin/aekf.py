@@ -353,18 +353,24 @@ class AekfBank:
         with np.errstate(all="ignore"):  # a non-finite vessel is reset below
             out = self.program.vector(*args)
         written = len(self._out_rows)
-        for row, value in zip(self._out_rows, out[:written]):
-            if consecutive:
+        if consecutive:
+            for row, value in zip(self._out_rows, out[:written]):
                 block[row] = value
-            else:
-                self._buf[row, slots] = value
+        else:  # one scatter of the whole table, not one per entry
+            table = np.empty((written, k))
+            for i, value in enumerate(out[:written]):
+                table[i] = value
+            self._buf[self._out_rows[:, None], slots] = table
         finite = np.broadcast_to(out[-1], (k,))
         if not finite.all():
             for i in np.flatnonzero(~finite):
                 self.reset(int(slots[i]), y[i])
 
-        def columns(values):
-            return np.stack([np.broadcast_to(v, (k,)) for v in values], axis=1)
+        def columns(values):  # (k, len) from rows, some of them folded to a number
+            table = np.empty((k, len(values)))
+            for j, value in enumerate(values):
+                table[:, j] = value
+            return table
 
         return StepResult(
             excited=columns(out[written + self.m : -2]).astype(bool),
