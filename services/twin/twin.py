@@ -328,17 +328,22 @@ class TwinGroup:
         theta, std, level = bank.theta[s], bank.theta_std(s), bank.excitation[s]
         enough = level >= bank.config.excitation_min
         if self.otter:
-            loss, loss_std, seen, side_level = theta, std, enough, level
+            loss, loss_std, seen = theta, std, enough
         else:
             loss, loss_std, seen = self._kinematic_losses(theta, std, u, bank.x[s, 2], self._hull(s))
             seen &= enough.all(axis=1)[:, None]
-            side_level = np.repeat(level.min(axis=1)[:, None], 2, axis=1)
         return FedFixes(
             model=self.model, reason=reasons, detail=details, accepted=ok, t_s=t, status=status,
             x=bank.x[s], theta=theta, theta_std=std, excitation=level, excited=excited, u=u,
             low_speed=low_speed, loss=loss, loss_std=loss_std, side_excited=seen & (status == 1)[:, None],
-            side_excitation=side_level,
+            side_excitation=self.side_excitation(level),
         )  # fmt: skip
+
+    def side_excitation(self, level: np.ndarray) -> np.ndarray:
+        """Smoothed excitation per propeller, (k, 2), from the per-direction levels (k, p):
+        theta's own for the otter model; for the kinematic model both sides rest on both
+        directions, so the weaker one."""
+        return level if self.otter else np.repeat(level.min(axis=1)[:, None], 2, axis=1)
 
     @staticmethod
     def _kinematic_losses(theta, std, u, speed, hull):
@@ -455,8 +460,6 @@ class Twin:
         return fed.estimate(0)
 
     def side_excitation(self) -> dict[str, float]:
-        """Smoothed excitation per propeller: theta's own for the otter model; for the kinematic
-        model both sides rest on both directions, so the weaker one."""
+        """Smoothed excitation per propeller (see ``TwinGroup.side_excitation``)."""
         level = self.bank.excitation[self._row()]
-        per_side = level if self.group.otter else np.full(2, level.min())
-        return dict(zip(SIDES, per_side.tolist()))
+        return dict(zip(SIDES, self.group.side_excitation(level[None, :])[0].tolist()))
