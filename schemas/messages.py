@@ -17,7 +17,8 @@ AlertKind = Literal[
 ]
 AlertLevel = Literal["warning", "critical"]
 AlertState = Literal["pending", "firing", "resolved", "stale"]
-EstimatorStatus = Literal["warming_up", "ok", "no_excitation", "reset"]
+# hull_out_of_range: beyond the speeds the hull was learned at, the common loss is not judged
+EstimatorStatus = Literal["warming_up", "ok", "no_excitation", "reset", "hull_out_of_range"]
 HullSource = Literal["book", "file", "learning", "learned"]
 # Integers a vessel sends are bounded: JSON carries any integer, and one past 64 bits that a
 # vessel sent (or a lost_by_seq summed from its seq gaps) would make the estimator's MessagePack
@@ -69,7 +70,7 @@ class FaultEstimate(msgspec.Struct, frozen=True, kw_only=True):
     common_loss: float
     port_one_sided: float
     stbd_one_sided: float
-    port_excited: bool  # enough excitation to judge this propeller
+    port_excited: bool  # judged: the twin has pinned this propeller's loss (its std below the trust level)
     stbd_excited: bool
     port_excitation: float
     stbd_excitation: float

@@ -1,6 +1,8 @@
 """The batched AEKF against the paper's equations (services.twin.aekf_reference), against
 itself one vessel at a time, and under bad input."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -61,6 +63,8 @@ def test_a_fleet_steps_as_the_papers_equations_do_vessel_by_vessel(case):
     ys, us, dts = random_run(rng, steps, vessels, u_mean, u_std)
     us[40:70, ::2] = 0.0  # a pause: the excitation fades until the guard freezes theta and S
     us[100:160, 1::3, 1] = 0.0  # one input still: one direction excited, the other not
+    extra = np.zeros((steps, vessels, model.n_measured))
+    extra[120:180, 2::2, 3] = 1e4  # a course held at low speed is no measurement
     bank = AekfBank(model, config, capacity=vessels)
     slots = [bank.add(ys[0, v]) for v in range(vessels)]
     references = [AekfReference(model, config, ys[0, v]) for v in range(vessels)]
@@ -71,8 +75,8 @@ def test_a_fleet_steps_as_the_papers_equations_do_vessel_by_vessel(case):
         if not len(stepping):
             continue
         stepped = np.array(slots)[stepping]
-        result = bank.step(stepped, ys[k + 1, stepping], us[k, stepping], dts[k, stepping])
-        wants = [references[v].step(ys[k + 1, v], us[k, v], dts[k, v]) for v in stepping]
+        result = bank.step(stepped, ys[k + 1, stepping], us[k, stepping], dts[k, stepping], extra[k, stepping])
+        wants = [references[v].step(ys[k + 1, v], us[k, v], dts[k, v], extra[k, v]) for v in stepping]
         assert result.excited.tolist() == [w.excited.tolist() for w in wants]
         assert result.frozen.tolist() == [w.frozen for w in wants] and not result.reset.any()
         frozen += sum(w.frozen for w in wants)
@@ -100,7 +104,7 @@ def test_the_printed_program_is_the_one_the_bank_runs(model_name):
     bank = AekfBank(model, config, capacity=1)
     slot = bank.add([1.0, 2.0, 1.5, 0.3])
     bank.theta[slot] = [0.1, 0.2]
-    args = bank._buf[bank._in_rows, slot].tolist() + [1.2, 2.1, 1.4, 0.32] + [0.4, 0.1] + [0.2]
+    args = bank._buf[bank._in_rows, slot].tolist() + [1.2, 2.1, 1.4, 0.32] + [0.0, 0.0, 0.0, 0.5] + [0.4, 0.1] + [0.2]
     namespace = {"__builtins__": {"abs": abs}, **vars(SCALAR)}
     exec(program_source(model, config), namespace)  # noqa: S102 - the printed program under test
     printed = namespace[f"aekf_{model_name}"](*args)
@@ -182,6 +186,26 @@ def test_forgetting_spares_a_direction_the_input_does_not_excite():
         assert result.excited[0].tolist() == [True, False]
     assert bank.J[slot, 1, 1] == pytest.approx(J_rr, rel=1e-6)  # no lambda^-k wind-up of S_rr
     assert bank.J[slot, 0, 0] > 10 * J_rr  # theta_a gathered information
+
+
+def test_forgetting_spares_a_combination_the_motion_does_not_show():
+    # A crawl with the course held (no measurement): equal thrusts show the sum of the losses,
+    # each diagonal entry of the information looks large, but port minus starboard is barely
+    # seen. Judged by eigen-directions it is not forgotten; forgetting it (as a per-diagonal
+    # rule would, and as no guard does) lets S wind up along it.
+    sum_, diff = np.array([1.0, 1.0]) / np.sqrt(2.0), np.array([1.0, -1.0]) / np.sqrt(2.0)
+    banks = {}
+    for guard in (True, False):
+        bank = AekfBank(OtterModel(), replace(TUNING["otter"], guard=guard), capacity=1)
+        slot = bank.add([0.0, 0.0, 0.1, 0.0])
+        start = diff @ bank.J[slot] @ diff
+        for k in range(300):
+            bank.step([slot], [[0.02 * (k + 1), 0.0, 0.1, 0.0]], [[3.9, 3.9]], [0.2], [[0.0, 0.0, 0.0, 1e4]])
+        banks[guard] = bank
+        assert sum_ @ bank.J[slot] @ sum_ > 5.0 * start  # the sum was seen, on both diagonals
+    assert diff @ banks[True].J[0] @ diff >= start  # kept (and a little learned)
+    assert diff @ banks[False].J[0] @ diff < 0.5 * start  # forgotten without the guard
+    assert (banks[True].theta_std(0) < 0.7 * banks[False].theta_std(0)).all()
 
 
 def test_course_innovation_is_wrapped():

@@ -26,7 +26,8 @@ def test_jacobian_of_the_whole_transition_matches_finite_differences(model):
     x = rng.normal(size=(6, n)) * ([10, 10, 2, 3, 0.3][:n])
     u = rng.normal(size=(6, p)) * (40.0 if model.name == "otter" else 0.5)
     dt = rng.uniform(0.01, 1.0, 6)
-    hull = np.tile(model.default_params, (6, 1))
+    learned = OtterParams(d_uu_ns2pm2=20.0, surge_bias_n=-6.0)  # the surge row's quadratic drag too
+    hull = np.tile(model.params_row(learned) if model.name == "otter" else model.default_params, (6, 1))
     _, F, _ = model.transition(x, u, dt, hull)
 
     def moved(x):
@@ -50,12 +51,13 @@ def test_the_yaw_damping_makes_b_depend_on_the_rate():  # the case the whole Jac
 
 
 def test_otter_model_small_steps_follow_the_surge_and_yaw_equations():
-    model, p = OtterModel(), OtterParams()
+    model, p = OtterModel(), OtterParams(d_uu_ns2pm2=20.0, surge_bias_n=3.0)
     x = np.array([[0.0, 0.0, 1.2, 0.1, 0.05]])
     dt = np.array([1e-3])
     u = np.array([[60.0, 40.0]])
-    out = plant_step(model, x, u, np.zeros((1, 2)), dt)[0]
-    assert (out[2] - 1.2) / 1e-3 == pytest.approx((100.0 - p.d_u_nspm * 1.2) / p.m11_kg, rel=1e-3)
+    out = plant_step(model, x, u, np.zeros((1, 2)), dt, model.params_row(p)[None])[0]
+    surge = 100.0 + p.surge_bias_n - p.d_u_nspm * 1.2 - p.d_uu_ns2pm2 * 1.2 * 1.2
+    assert (out[2] - 1.2) / 1e-3 == pytest.approx(surge / p.m11_kg, rel=1e-3)
     yaw = p.lever_m * 20.0 - p.d_r_nms * 0.05 - p.d_rr_nms2 * 0.05 * 0.05
     assert (out[4] - 0.05) / 1e-3 == pytest.approx(yaw / p.m33_kgm2, rel=1e-3)
     assert out[3] == pytest.approx(0.1 + 1e-3 * 0.05)
@@ -96,3 +98,14 @@ def test_a_steady_turn_settles_at_the_continuous_equilibrium(dt):
     for _ in range(int(120 / dt)):
         x = plant_step(model, x, np.array([[60.0 + diff / 2, 60.0 - diff / 2]]), np.zeros((1, 2)), np.array([dt]))
     assert x[0, 4] == pytest.approx(r_eq, rel=0.03 if dt <= 0.2 else 0.2)  # measured: 1 %, 16 %
+
+
+@pytest.mark.parametrize("dt_s", [0.2, 1.0])
+def test_the_surge_equilibrium_with_quadratic_drag_is_exact_at_any_rate(dt_s):
+    # thrust held, the discrete surge settles where d_u U + d_uu U^2 = T + b, at 5 Hz and 1 Hz
+    model, p = OtterModel(), OtterParams(d_uu_ns2pm2=25.0, surge_bias_n=-4.0)
+    x, u = np.array([[0.0, 0.0, 0.3, 0.0, 0.0]]), np.array([[70.0, 70.0]])
+    for _ in range(200):
+        x = plant_step(model, x, u, np.zeros((1, 2)), np.array([dt_s]), model.params_row(p)[None])
+    speed = x[0, 2]
+    assert p.d_u_nspm * speed + p.d_uu_ns2pm2 * speed * speed == pytest.approx(140.0 + p.surge_bias_n, rel=1e-9)

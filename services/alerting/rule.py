@@ -49,14 +49,16 @@ def alert_id(vessel: str, kind: str, side: str | None, level: str) -> str:
     return f"{vessel}/{kind}/{side or '-'}/{level}"
 
 
-def rule_input(
-    rule: AlertRule, port_one_sided: float, stbd_one_sided: float, common: float, port_excited: bool, stbd_excited: bool
-) -> tuple[float, bool]:
-    """The (value, excited) a loss rule judges: a side's one-sided loss, or the common loss,
-    which needs both sides excited."""
+def rule_input(rule: AlertRule, estimate: FaultEstimate) -> tuple[float, bool]:
+    """The (value, judged) a loss rule takes from an estimate: a side's one-sided loss, or the
+    common loss, which needs both sides judged and the hull inside the speeds it was learned at
+    (beyond them a drag mismatch reads as a common loss)."""
     if rule.kind == "propeller_loss":
-        return (port_one_sided, port_excited) if rule.side == "port" else (stbd_one_sided, stbd_excited)
-    return common, port_excited and stbd_excited
+        if rule.side == "port":
+            return estimate.port_one_sided, estimate.port_excited
+        return estimate.stbd_one_sided, estimate.stbd_excited
+    judged = estimate.port_excited and estimate.stbd_excited and estimate.status != "hull_out_of_range"
+    return estimate.common_loss, judged
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,14 +149,7 @@ def judge_estimate(trackers, estimate: FaultEstimate, silenced: bool = False) ->
     the aggregator's judgement and ``propwatch analyze``'s."""
     out = []
     for tracker in trackers:
-        value, excited = rule_input(
-            tracker.rule,
-            estimate.port_one_sided,
-            estimate.stbd_one_sided,
-            estimate.common_loss,
-            estimate.port_excited,
-            estimate.stbd_excited,
-        )
+        value, excited = rule_input(tracker.rule, estimate)
         was = tracker.state
         transition = tracker.update(estimate.t_s, value, excited)
         alert = tracker_alert(estimate.vessel, was, transition, silenced) if transition else None

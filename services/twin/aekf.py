@@ -29,9 +29,11 @@ which needs one p x p inverse a step and no m x m one beyond Sig's.
 
 Guards the paper lacks: inverses are Cholesky solves; P and J are computed from their upper
 triangles (symmetric by construction); course innovations are wrapped into (-pi, pi];
-forgetting (the lambda) acts only on the theta directions this step excites, and theta and S
-are frozen when no direction is excited (without this S grows as lambda^-k through a pause and
-the next input step throws theta wild); a step that would put a NaN or inf into the state (or
+forgetting (the lambda) acts only on the eigen-directions of theta's information that this step
+excites, and theta and S are frozen when it excites none (without this S grows as lambda^-k
+through a pause, or along a combination the motion does not show, and the next input step
+throws theta wild); a fix can add variance to a measurement row (a course held at low speed is
+no measurement); a step that would put a NaN or inf into the state (or
 an innovation covariance that is not positive definite) resets that vessel instead of raising.
 """
 
@@ -78,9 +80,10 @@ class AekfConfig:
     lam: float = 0.995  # forgetting factor lambda in (0, 1)
     adapt: float = 0.999  # online noise adaptation a; 1 turns it off
     guard: bool = True  # the excitation guard
-    # A theta direction counts as excited when the information this step carries about it,
-    # diag(Om' Sig^-1 Om) / (1 - lambda) (the S^-1 it would hold S at if kept up), is above this.
-    # It scales with dt^2 / R: pick it per model and rate.
+    # An eigen-direction of the information this step carries about theta, Om' Sig^-1 Om, is
+    # excited (forgotten, and theta moves along it) when its eigenvalue over (1 - lambda) (the
+    # S^-1 it would hold S at if kept up) is above this; a theta direction is reported excited
+    # when its marginal information is. It scales with dt^2 / R: pick it per model and rate.
     excitation_min: float = 1e-3
 
     def __post_init__(self) -> None:
@@ -107,7 +110,7 @@ class StepResult:
 SYMMETRIC = ("P", "J", "Q", "R")  # stored whole, traced from the upper triangle
 
 
-def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, u: list, dt, xp) -> dict:
+def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, r_extra: list, u: list, dt, xp) -> dict:
     """One AEKF step of one vessel, entry by entry (DESIGN 3.4). Runs on symbols once per model
     and tuning (``AekfBank`` compiles it, services.twin.straightline), so every structural zero
     of F, B and C costs nothing. Matrices are lists of rows.
@@ -124,7 +127,8 @@ def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, u: list, dt, 
     FP = matmul(F, P)
     Pm = symmetric(n, lambda i, j: sum(a * b for a, b in zip(FP[i], F[j])) + Q[i][j])  # eq 15: F P F' + Q
     CPm = Pm[:m]  # C = [I_m 0]: the measured states come first
-    Sig = symmetric(m, lambda i, j: Pm[i][j] + R[i][j])  # eq 16: C Pm C' + R
+    # eq 16: C Pm C' + R, plus the variance this fix adds to a row (a course held at low speed)
+    Sig = symmetric(m, lambda i, j: Pm[i][j] + R[i][j] + (r_extra[i] if i == j else 0.0))
     FUPhi = add(matmul(F, Ups), Phi)
     Om = FUPhi[:m]  # eq 20: Om = C (F Ups_old + Phi)
     L = cholesky(Sig, xp)
@@ -133,20 +137,27 @@ def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, u: list, dt, 
     P_new = symmetric(n, lambda i, j: Pm[i][j] - sum(a * b for a, b in zip(Wt[i], Wt[j])))  # eq 18: (I - K C) Pm
     Ups_new = sub(FUPhi, matmul(Wt, Z))  # eq 19: (I - K C)(F Ups_old + Phi)
 
-    # The information about theta this step carries, Om' Sig^-1 Om; its diagonal over
-    # (1 - lambda) is the excitation of each direction (the S^-1 it would hold if kept up).
+    # The information about theta this step carries, Om' Sig^-1 Om, judged by what it pins down:
+    # its eigen-directions (a combination such as port minus starboard can be unseen while each
+    # diagonal entry looks large) for forgetting and freezing, and each direction's marginal
+    # information (with the other unknown) for ``excited``; levels are over (1 - lambda), the
+    # S^-1 they would hold if kept up.
     Zt = transpose(Z)
     info = symmetric(p, lambda i, j: sum(a * b for a, b in zip(Zt[i], Zt[j])))
-    level = [info[j][j] / (1.0 - cfg.lam) for j in range(p)]
+    seen, level = _information_guard(info, cfg, xp)
     excited = [lv >= cfg.excitation_min if cfg.guard else True for lv in level]
-    frozen = xp.lnot(_any(excited, xp))
+    frozen = xp.lnot(seen["any"]) if cfg.guard else 0.0
+    projector = seen["projector"] if cfg.guard else [[1.0 if i == j else 0.0 for j in range(p)] for i in range(p)]
     # Eqs 21-23 in information form: J = D J D + Om' Sig^-1 Om, S = J^-1, G = S Om' Sig^-1,
-    # with D = diag(lambda^1/2) on the directions this step excites and 1 elsewhere. When every
-    # direction is excited this is exactly the paper's Lam, G and S; D = 1 keeps an unexcited
-    # direction from winding up as lambda^-k. Frozen (nothing excited): G = 0, J held.
-    # Masks enter as 0/1 factors, exact for finite values (np.where branches per vessel).
-    d = [1.0 + e * (cfg.lam**0.5 - 1.0) for e in excited]
-    J_new = symmetric(p, lambda i, j: d[i] * J[i][j] * d[j] + info[i][j])
+    # with D = I + (lambda^1/2 - 1) Pi and Pi the projector on the eigen-directions this step
+    # excites. When every direction is excited (D = lambda^1/2 I) this is exactly the paper's
+    # Lam, G and S; an unexcited direction is not forgotten (it would wind up as lambda^-k).
+    # Frozen (nothing excited): G = 0, J held. Masks enter as 0/1 factors, exact for finite
+    # values (np.where branches per vessel).
+    shrink = cfg.lam**0.5 - 1.0
+    D = [[(1.0 if i == j else 0.0) + shrink * projector[i][j] for j in range(p)] for i in range(p)]
+    DJ = matmul(D, J)
+    J_new = symmetric(p, lambda i, j: sum(a * b for a, b in zip(DJ[i], D[j])) + info[i][j])
 
     x_pred = [f + bu for f, bu in zip(fx, matvec(B, u))]  # f(xhat) + B u
     if cfg.ordering == "predictive":
@@ -188,11 +199,35 @@ def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, u: list, dt, 
     return {"state": new, "innovation": ytil, "excited": excited, "frozen": frozen, "finite": finite}
 
 
-def _any(flags: list, xp):
-    out = flags[0]
-    for flag in flags[1:]:
-        out = xp.lor(out, flag)
-    return out
+def _information_guard(info: list, cfg: AekfConfig, xp) -> tuple[dict, list]:
+    """What a step's theta information (2 x 2, [[a, b], [b, c]]) pins down: ``any`` (its larger
+    eigenvalue reaches the excitation level), the ``projector`` on its excited eigen-directions
+    (I when both are, v v' with v the larger's unit eigenvector when only it is, else 0), and
+    each direction's marginal level, the Schur complement det / (the other's diagonal) over
+    (1 - lambda). Closed form: the tracer has no eigen-solver, and both models have p = 2."""
+    if len(info) != 2:
+        raise ValueError("the excitation guard is written for two theta directions")
+    (a, b), (_, c) = info
+    floor = cfg.excitation_min * (1.0 - cfg.lam)
+    half_gap = 0.5 * (a - c)
+    disc = xp.sqrt(half_gap * half_gap + b * b)
+    l_max, l_min = 0.5 * (a + c) + disc, 0.5 * (a + c) - disc
+    both = l_min >= floor
+    one = (l_max >= floor) * (1.0 - both)
+    # v ~ (l_max - c, b) when a >= c, else (b, l_max - a): the better-conditioned of the two forms
+    first = a >= c
+    w0 = xp.where(first, l_max - c, b)
+    w1 = xp.where(first, b, l_max - a)
+    norm2 = w0 * w0 + w1 * w1
+    inv = 1.0 / xp.where(norm2 > 0.0, norm2, 1.0)
+    w = (w0, w1)
+    projector = [[both * (1.0 if i == j else 0.0) + one * w[i] * w[j] * inv for j in range(2)] for i in range(2)]
+    det = a * c - b * b  # Schur complement a - b^2 / c; with c = 0 (then b = 0 too) it is a
+    marginal = [
+        xp.where(other > 0.0, det / xp.where(other > 0.0, other, 1.0), own) / (1.0 - cfg.lam)
+        for own, other in ((a, c), (c, a))
+    ]
+    return {"any": l_max >= floor, "projector": projector}, marginal
 
 
 def _innovation(model: Model, y: list, predicted: list, xp) -> list:
@@ -292,8 +327,9 @@ class AekfBank:
                 _place(state[name], index, value)
                 if name in SYMMETRIC:
                     _place(state[name], index[::-1], value)
-            y, u, dt = inputs[k_state : k_state + m], inputs[k_state + m : k_state + m + p], inputs[-1]
-            out = recursion(self.model, self.config, state, y, u, dt, xp)
+            y, r_extra = inputs[k_state : k_state + m], inputs[k_state + m : k_state + 2 * m]
+            u, dt = inputs[k_state + 2 * m : k_state + 2 * m + p], inputs[-1]
+            out = recursion(self.model, self.config, state, y, r_extra, u, dt, xp)
             outputs = {}
             for name, _, _ in self._fields:
                 new = out["state"].get(name)
@@ -304,8 +340,10 @@ class AekfBank:
             return outputs | {name: out[name] for name in ("innovation", "excited", "frozen", "finite")}
 
         names = [_input_name(self.model, name, index) for name, index in reads]
-        names += [f"y_{s}" for s in self.model.state_names[:m]] + [f"u_{s}" for s in self.model.input_names] + ["dt"]
-        program = Program(step, k_state + m + p + 1, name=f"aekf_{self.model.name}", input_names=names)
+        measured = self.model.state_names[:m]
+        names += [f"y_{s}" for s in measured] + [f"r_extra_{s}" for s in measured]
+        names += [f"u_{s}" for s in self.model.input_names] + ["dt"]
+        program = Program(step, k_state + 2 * m + p + 1, name=f"aekf_{self.model.name}", input_names=names)
         shapes = {name: shape for name, _, shape in self._fields}
         out_rows = np.array(
             [row_of[name, index] for name in written for index in np.ndindex(shapes[name])], dtype=np.intp
@@ -362,21 +400,23 @@ class AekfBank:
         return np.sqrt(np.diagonal(self.S(slots), axis1=1, axis2=2) / (1.0 + self.config.lam))
 
     # --- the recursion ------------------------------------------------------------------
-    def step(self, slots, y: np.ndarray, u: np.ndarray, dt_s: np.ndarray) -> StepResult:
+    def step(self, slots, y: np.ndarray, u: np.ndarray, dt_s: np.ndarray, r_extra=None) -> StepResult:
         """One AEKF step for the vessels in ``slots`` with measurements y (k, m), inputs u (k, p)
-        and time since their last step dt (k,)."""
+        and time since their last step dt (k,); ``r_extra`` (k, m) is variance these fixes add
+        to R's diagonal (0 when None)."""
         slots = np.asarray(slots, dtype=np.intp).reshape(-1)
         k = len(slots)
         y = np.asarray(y, dtype=float).reshape(k, self.m)
         u = np.asarray(u, dtype=float).reshape(k, self.p)
         dt = np.asarray(dt_s, dtype=float).reshape(k)
+        extra = np.zeros((k, self.m)) if r_extra is None else np.asarray(r_extra, dtype=float).reshape(k, self.m)
         if k == 1:
-            return self._step_one(int(slots[0]), y[0], u[0], float(dt[0]))
-        return self._step_many(slots, y, u, dt)
+            return self._step_one(int(slots[0]), y[0], extra[0], u[0], float(dt[0]))
+        return self._step_many(slots, y, extra, u, dt)
 
-    def _step_one(self, slot: int, y: np.ndarray, u: np.ndarray, dt: float) -> StepResult:
+    def _step_one(self, slot: int, y: np.ndarray, extra: np.ndarray, u: np.ndarray, dt: float) -> StepResult:
         """One vessel on Python floats: a few hundred float operations, no numpy calls."""
-        args = self._buf[self._in_rows, slot].tolist() + y.tolist() + u.tolist() + [dt]
+        args = self._buf[self._in_rows, slot].tolist() + y.tolist() + extra.tolist() + u.tolist() + [dt]
         named = self._outputs
         try:
             out = self.program.scalar(*args)
@@ -398,7 +438,7 @@ class AekfBank:
             innovation=np.array([innovation], dtype=float),
         )
 
-    def _step_many(self, slots: np.ndarray, y: np.ndarray, u: np.ndarray, dt: np.ndarray) -> StepResult:
+    def _step_many(self, slots, y: np.ndarray, extra: np.ndarray, u: np.ndarray, dt: np.ndarray) -> StepResult:
         """All stepped vessels at once, a (k,) array per entry. Consecutive slots (a fleet
         stepping together) are read and written in place; others are gathered and scattered,
         only the entries the step reads and writes."""
@@ -409,7 +449,8 @@ class AekfBank:
             state = [block[r] for r in self._in_rows]
         else:
             state = list(self._buf[self._in_rows[:, None], slots])
-        args = state + list(np.ascontiguousarray(y.T)) + list(np.ascontiguousarray(u.T)) + [dt]
+        columns_in = (np.ascontiguousarray(a.T) for a in (y, extra, u))
+        args = state + [row for rows in columns_in for row in rows] + [dt]
         with np.errstate(all="ignore"):  # a non-finite vessel is reset below
             out = self.program.vector(*args)
         named = self._outputs

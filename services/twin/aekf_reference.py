@@ -9,9 +9,11 @@ tests/test_aekf.py holds it to this, step for step.
 
 Besides the paper's lines there are, each marked, what DESIGN 3.4 adds:
 - the authors' code: the ``paper`` ordering and the online adaptation of Q and R (a < 1);
-- guards: angles wrapped into (-pi, pi], and the excitation guard (``guard=True``): forgetting
-  acts only on the theta directions this step excites, and theta and S are held when it
-  excites none. With every direction excited, or ``guard=False``, eqs 21-23 are the paper's.
+- guards: angles wrapped into (-pi, pi]; variance a fix adds to a measurement row (``r_extra``,
+  a course held at low speed); and the excitation guard (``guard=True``): forgetting acts only
+  on the eigen-directions of theta's information that this step excites, and theta and S are
+  held when it excites none. With every direction excited, or ``guard=False``, eqs 21-23 are
+  the paper's.
 The bank's reset of a vessel whose step goes non-finite has no counterpart here.
 """
 
@@ -47,8 +49,9 @@ class AekfReference:
         self.S, self.Upsilon = _diag(config.s0, p), np.zeros((n, p))
         self.theta, self.excitation = np.zeros(p), np.zeros(p)
 
-    def step(self, y, u, dt: float) -> ReferenceStep:
-        """One step with the measurement y (m,), the input u (p,) and dt since the last step."""
+    def step(self, y, u, dt: float, r_extra=0.0) -> ReferenceStep:
+        """One step with the measurement y (m,), the input u (p,), dt since the last step, and
+        the variance this fix adds to each measurement row (``r_extra``, (m,) or a number)."""
         C, I, lam, a = self.C, np.eye(len(self.x)), self.config.lam, self.config.adapt  # noqa: E741 (the paper's I)
         u = np.asarray(u, dtype=float)
         # f(xhat), B of x+ = f(x) + B u_eff with u_eff = (I - diag theta) u, and F, the Jacobian
@@ -58,26 +61,31 @@ class AekfReference:
         Phi = -B @ np.diag(u)  # so that x+ = f(x) + B u + Phi theta
 
         Pm = F @ self.P @ F.T + self.Q  # eq 15: P(k|k-1)
-        Sigma = C @ Pm @ C.T + self.R  # eq 16
+        Sigma = C @ Pm @ C.T + self.R + np.diag(np.broadcast_to(r_extra, len(C)))  # eq 16 (+ the fix's extra)
         K = Pm @ C.T @ np.linalg.inv(Sigma)  # eq 17
         P = (I - K @ C) @ Pm  # eq 18
         Upsilon = (I - K @ C) @ (F @ self.Upsilon + Phi)  # eq 19
         Omega = C @ (F @ self.Upsilon + Phi)  # eq 20
 
-        # Guard: the information this step carries about each theta direction, over (1 - lambda)
-        # (the S^-1 it would hold S at if kept up), decides which directions are excited.
-        level = np.diag(Omega.T @ np.linalg.inv(Sigma) @ Omega) / (1.0 - lam)
+        # Guard: the information this step carries about theta, over (1 - lambda) (the S^-1 it
+        # would hold S at if kept up): its eigen-directions above the level are excited; a theta
+        # direction is reported excited when its marginal information (the other unknown) is.
+        info = Omega.T @ np.linalg.inv(Sigma) @ Omega / (1.0 - lam)
+        eigenvalues, vectors = np.linalg.eigh(info)
+        seen = eigenvalues >= self.config.excitation_min if self.config.guard else np.ones(len(info), bool)
+        level = np.array([_marginal(info, j) for j in range(len(info))])
         excited = level >= self.config.excitation_min if self.config.guard else np.ones(len(level), bool)
-        # Guard: an unexcited direction is not forgotten. Scaling it by lambda^1/2 beforehand
-        # cancels eq 23's 1/lambda on it: S becomes (D S^-1 D + Omega' Sigma^-1 Omega)^-1 with
-        # D = lambda^1/2 on the excited directions and 1 elsewhere, as in the bank. With every
-        # direction excited, c = 1 and eqs 21-23 are the paper's.
-        c = np.where(excited, 1.0, np.sqrt(lam))
-        S = c[:, None] * self.S * c[None, :]
+        # Guard: an unexcited eigen-direction is not forgotten. Scaling S by c = lambda^1/2 D^-1
+        # beforehand cancels eq 23's 1/lambda there: S becomes (D S^-1 D + Omega' Sigma^-1 Omega)^-1
+        # with D = I + (lambda^1/2 - 1) Pi, Pi the projector on the excited eigen-directions, as
+        # in the bank. With every direction excited, c = I and eqs 21-23 are the paper's.
+        Pi = vectors[:, seen] @ vectors[:, seen].T
+        c = np.sqrt(lam) * np.eye(len(info)) + (1.0 - np.sqrt(lam)) * Pi
+        S = c @ self.S @ c
         Lambda = np.linalg.inv(lam * Sigma + Omega @ S @ Omega.T)  # eq 21
         G = S @ Omega.T @ Lambda  # eq 22
         S = (S - S @ Omega.T @ Lambda @ Omega @ S) / lam  # eq 23
-        frozen = not excited.any()
+        frozen = not seen.any()
         if frozen:  # guard: no direction excited: theta and S are held
             G, S = np.zeros_like(G), self.S
 
@@ -102,3 +110,11 @@ class AekfReference:
     def _wrapped(self, y_tilde: np.ndarray) -> np.ndarray:
         """Guard: the course innovation wrapped into (-pi, pi] before it touches K or G."""
         return np.where(self.model.angle_states[: len(y_tilde)], wrap_pi(y_tilde), y_tilde)
+
+
+def _marginal(info: np.ndarray, j: int) -> float:
+    """The information about direction j with the others unknown: the Schur complement of the
+    rest (a pseudo-inverse where the rest carries none)."""
+    rest = [i for i in range(len(info)) if i != j]
+    block = info[np.ix_(rest, rest)]
+    return float(info[j, j] - info[j, rest] @ np.linalg.pinv(block) @ info[rest, j])

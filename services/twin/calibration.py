@@ -1,13 +1,16 @@
 """Learning the hull (DESIGN 3.3b): least squares on the otter model's surge and yaw rows.
 
 On a healthy log with commands, with U = SOG and r = d(course)/dt from local quadratic fits:
-    surge:  T_port + T_stbd - m11 U'  =  d_u U - b            (b: surge bias, N)
+    surge:  T_port + T_stbd - m11 U'  =  d_u U + d_uu |U| U - b   (b: surge bias, N)
     yaw:    l (T_port - T_stbd)       =  m33 r' + d_r r + d_rr |r| r
 The thrusts are the twin's own (a book-hull otter Twin run over the log), so the learned hull
 is consistent with what the twin will see. What the log cannot show is kept at the base value
-and said so: a steady speed fits b alone (d_u and b are collinear at one speed), and a log
-without turns fits no yaw term. The result is frozen: drag is never estimated online beside
-theta (at constant thrust it is indistinguishable from a loss on both propellers).
+and said so: a steady speed fits b alone (d_u and b are collinear at one speed), a narrow spread
+of speeds d_u and b, a wide one the quadratic drag too; a log without turns fits no yaw term.
+The speeds the log ran at (its 2nd to 98th percentile) are the hull's learned range: beyond it
+the twin says ``hull_out_of_range`` rather than read an extrapolated drag as a loss. The result
+is frozen: drag is never estimated online beside theta (at constant thrust it is
+indistinguishable from a loss on both propellers).
 """
 
 from dataclasses import dataclass, field
@@ -19,6 +22,7 @@ from services.twin.otter_params import OtterParams
 from services.twin.twin import FixRejected, Twin, TwinConfig
 
 MIN_SPEED_SPREAD_MPS = 0.15  # std of U below which d_u is not fitted
+MIN_QUADRATIC_SPREAD_MPS = 0.25  # and below which d_uu is not
 MIN_RATE_SPREAD_RADPS = 0.01  # std of r below which yaw is not fitted
 MIN_SPEED_MPS = 0.5  # COG-derived rates are noise below this
 
@@ -55,8 +59,10 @@ class Calibration:
             )
         p = self.params
         lines.append(
-            f"hull: d_u {p.d_u_nspm:.2f} N s/m, surge bias {p.surge_bias_n:+.2f} N, m33 {p.m33_kgm2:.2f} kg m^2, "
-            f"d_r {p.d_r_nms:.2f} N m s, d_rr {p.d_rr_nms2:.1f} N m s^2"
+            f"hull: d_u {p.d_u_nspm:.2f} N s/m, d_uu {p.d_uu_ns2pm2:.2f} N s^2/m^2, "
+            f"surge bias {p.surge_bias_n:+.2f} N, m33 {p.m33_kgm2:.2f} kg m^2, d_r {p.d_r_nms:.2f} N m s, "
+            f"d_rr {p.d_rr_nms2:.1f} N m s^2; "
+            f"learned at {p.u_min_mps:.2f}-{p.u_max_mps:.2f} m/s"
         )
         return "\n".join(lines)
 
@@ -87,6 +93,35 @@ def _fit(design: np.ndarray, target: np.ndarray, names: list[str]) -> tuple[dict
     return dict(zip(names, coef.tolist())), RowFit(names, r2, float(np.sqrt(np.mean(residual**2))), len(target))
 
 
+def _fit_surge(speed, target, base: OtterParams, speed_std: float) -> tuple[dict[str, float], RowFit]:
+    """The surge row with the terms the spread of speeds supports (the rest kept at base)."""
+    columns = {"d_u_nspm": speed, "d_uu_ns2pm2": np.abs(speed) * speed, "surge_bias_n": -np.ones(len(speed))}
+    if speed_std >= MIN_QUADRATIC_SPREAD_MPS:
+        names = ["d_u_nspm", "d_uu_ns2pm2", "surge_bias_n"]
+        fit, row = _fit(np.stack([columns[n] for n in names], axis=1), target, names)
+        if fit["d_uu_ns2pm2"] >= 0.0 and fit["d_u_nspm"] > 0.0:
+            return fit, row
+        note = "the quadratic drag fitted was not physical: linear drag only"
+    elif speed_std >= MIN_SPEED_SPREAD_MPS:
+        note = f"speeds spread too little (std {speed_std:.3f} < {MIN_QUADRATIC_SPREAD_MPS} m/s) for quadratic drag"
+    else:
+        fit, row = _fit(
+            columns["surge_bias_n"][:, None],
+            target - base.d_u_nspm * speed - base.d_uu_ns2pm2 * speed * np.abs(speed),
+            ["surge_bias_n"],
+        )
+        row.note = (
+            f"speed too steady (std {speed_std:.3f} < {MIN_SPEED_SPREAD_MPS} m/s) to separate drag from bias: d_u kept"
+        )
+        return fit, row
+    names = ["d_u_nspm", "surge_bias_n"]
+    fit, row = _fit(
+        np.stack([columns[n] for n in names], axis=1), target - base.d_uu_ns2pm2 * columns["d_uu_ns2pm2"], names
+    )
+    row.note = note
+    return fit, row
+
+
 def calibrate(fixes, base: OtterParams = OtterParams(), half_window: int = 12) -> Calibration:
     """Fit the hull on fixes (t_s, lat_deg, lon_deg, sog_mps, cog_deg, port_rpm_cmd, stbd_rpm_cmd)
     of a healthy run. Raises ValueError when too little of it is usable."""
@@ -114,14 +149,9 @@ def calibrate(fixes, base: OtterParams = OtterParams(), half_window: int = 12) -
 
     values = {name: getattr(base, name) for name in base.__struct_fields__}
     surge_target = thrust_sum[ok] - base.m11_kg * accel[ok]
-    if speed_std >= MIN_SPEED_SPREAD_MPS:
-        fit, surge = _fit(np.stack((speed[ok], -np.ones(ok.sum())), axis=1), surge_target, ["d_u_nspm", "surge_bias_n"])
-    else:
-        fit, surge = _fit(-np.ones((ok.sum(), 1)), surge_target - base.d_u_nspm * speed[ok], ["surge_bias_n"])
-        surge.note = (
-            f"speed too steady (std {speed_std:.3f} < {MIN_SPEED_SPREAD_MPS} m/s) to separate drag from bias: d_u kept"
-        )
+    fit, surge = _fit_surge(speed[ok], surge_target, base, speed_std)
     values.update(fit)
+    values["u_min_mps"], values["u_max_mps"] = (float(v) for v in np.percentile(speed[ok], [2.0, 98.0]))
 
     yaw_names = ["m33_kgm2", "d_r_nms", "d_rr_nms2"]
     if rate_std >= MIN_RATE_SPREAD_RADPS:

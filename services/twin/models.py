@@ -138,7 +138,7 @@ class OtterModel(_Stacked):
     """Command-aware (DESIGN 3.3): x = (N, E, U, psi, r), u = (T_port, T_stbd) from the commanded
     shaft speeds, theta = (port loss, stbd loss). In continuous time
 
-        U' = (T_port + T_stbd - d_u U + b) / m11,   psi' = r,
+        U' = (T_port + T_stbd - d_u U - d_uu |U| U + b) / m11,   psi' = r,
         r' = (l (T_port - T_stbd) - d_r r - d_rr |r| r) / m33,
 
     with b the learned surge bias (0 for the book hull); GNSS measures N, E, U (SOG) and psi (COG).
@@ -146,9 +146,11 @@ class OtterModel(_Stacked):
 
     Discretised over dt without the step-size limit of Euler (explicit Euler on the quadratic
     yaw damping diverges once |r| > m33 / (dt d_rr): 0.5 rad/s at 5 Hz, 0.1 rad/s at 1 Hz):
-    surge exactly for thrust held over dt, U+ = E_u U + (1 - E_u)(T + b) / d_u with
-    E_u = exp(-d_u dt / m11); yaw by Strang splitting: half the moment's impulse
-    c = dt l (T_port - T_stbd) / m33, then the exact solution of the damping alone,
+    surge by the exponential integrator of the drag linearised at U (exact for thrust held over
+    dt when d_uu = 0, and its equilibrium is the exact one: d_u U + d_uu U^2 = T + b):
+    with D = d_u + 2 d_uu |U|, E_u = exp(-D dt / m11) and g_u = (1 - E_u) / D,
+    U+ = E_u U + g_u (d_uu |U| U + b + T), linear in T as the filter needs. Yaw by Strang
+    splitting: half the moment's impulse c = dt l (T_port - T_stbd) / m33, then the exact solution of the damping alone,
     g(r) = E_r r / (1 + d_rr |r| h) with E_r = exp(-d_r dt / m33) and h = (1 - E_r) / d_r
     (-> dt / m33 as d_r -> 0; d_r may be negative on a learned hull), then the other half.
     Linear in u as the filter needs: r+ = g(r) + (1 + g'(r)) c / 2. A steady turn then settles
@@ -163,7 +165,7 @@ class OtterModel(_Stacked):
     theta_names = ("port", "stbd")
     n_measured = 4
     angle_states = np.array([False, False, False, True, False])
-    param_names = ("m11_kg", "m33_kgm2", "d_u_nspm", "d_r_nms", "d_rr_nms2", "lever_m", "surge_bias_n")
+    param_names = ("m11_kg", "m33_kgm2", "d_u_nspm", "d_r_nms", "d_rr_nms2", "lever_m", "surge_bias_n", "d_uu_ns2pm2")
 
     def __init__(self) -> None:
         self.default_params = self.params_row(OtterParams())
@@ -174,10 +176,22 @@ class OtterModel(_Stacked):
 
     def entries(self, x, u, dt_s, hull, xp):
         north, east, speed, course, rate = x
-        m11, m33, d_u, d_r, d_rr, lever, bias = hull
+        m11, m33, d_u, d_r, d_rr, lever, bias, d_uu = hull
         dt_cos, dt_sin = dt_s * xp.cos(course), dt_s * xp.sin(course)
-        e_u = xp.exp(-d_u * dt_s / m11)
-        g_u = -xp.expm1(-d_u * dt_s / m11) / d_u  # (1 - E_u) / d_u
+        # surge: E_u and g_u depend on U through D = d_u + 2 d_uu |U| (dD/dU = 2 d_uu sign U),
+        # and F_UU takes their slopes: dE_u/dD = -k E_u, dg_u/dD = (k E_u - g_u) / D, k = dt / m11
+        k_u = dt_s / m11
+        sign_u = xp.where(speed > 0.0, 1.0, xp.where(speed < 0.0, -1.0, 0.0))
+        drag_slope = d_u + 2.0 * d_uu * abs(speed)  # D
+        e_u = xp.exp(-drag_slope * k_u)
+        g_u = -xp.expm1(-drag_slope * k_u) / drag_slope
+        pushed = d_uu * abs(speed) * speed + bias + u[0] + u[1]
+        d_slope = 2.0 * d_uu * sign_u
+        f_uu = (
+            e_u
+            + (-k_u * e_u * speed + (k_u * e_u - g_u) / drag_slope * pushed) * d_slope
+            + g_u * 2.0 * d_uu * abs(speed)
+        )
         a_r = d_r * dt_s / m33
         e_r = xp.exp(-a_r)
         small = abs(a_r) < 1e-9
@@ -193,14 +207,14 @@ class OtterModel(_Stacked):
         fx = [
             north + speed * dt_cos,
             east + speed * dt_sin,
-            e_u * speed + g_u * bias,
+            e_u * speed + g_u * (d_uu * abs(speed) * speed + bias),
             course + 0.5 * dt_s * (rate + damped),
             damped,
         ]
         F = [
             [1.0, 0.0, dt_cos, -speed * dt_sin, 0.0],
             [0.0, 1.0, dt_sin, speed * dt_cos, 0.0],
-            [0.0, 0.0, e_u, 0.0, 0.0],
+            [0.0, 0.0, f_uu, 0.0, 0.0],
             [0.0, 0.0, 0.0, 1.0, 0.5 * dt_s * (1.0 + slope + torque)],
             [0.0, 0.0, 0.0, 0.0, slope + torque],
         ]

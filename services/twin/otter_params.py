@@ -23,6 +23,10 @@ class OtterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     n_max_radps: float = 104.0  # shaft speed limit (~993 rpm)
     shaft_tau_s: float = 0.1  # first-order shaft-speed lag
     surge_bias_n: float = 0.0  # constant surge force the hull needs beyond the drag law (learned)
+    d_uu_ns2pm2: float = 0.0  # quadratic surge damping (learned when the log spans speeds)
+    # the speeds (over ground) the hull was learned at; the book hull claims every speed
+    u_min_mps: float = 0.0
+    u_max_mps: float = math.inf
 
     def __post_init__(self) -> None:
         for name in ("m11_kg", "m33_kgm2", "d_u_nspm", "lever_m", "k_fwd", "k_rev", "n_max_radps", "shaft_tau_s"):
@@ -32,8 +36,10 @@ class OtterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         for name in ("d_r_nms", "d_rr_nms2", "surge_bias_n"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be finite")
-        if self.d_rr_nms2 < 0.0:  # d_r is effective and may be < 0 (see calibration)
-            raise ValueError("quadratic yaw damping must be >= 0")
+        if not math.isfinite(self.d_uu_ns2pm2) or self.d_uu_ns2pm2 < 0.0 or self.d_rr_nms2 < 0.0:
+            raise ValueError("quadratic dampings must be finite and >= 0")  # d_r may be < 0 (see calibration)
+        if not (0.0 <= self.u_min_mps < self.u_max_mps) or math.isnan(self.u_max_mps):
+            raise ValueError(f"learned speed range must be 0 <= min < max, got [{self.u_min_mps}, {self.u_max_mps}]")
 
 
 def params_from_toml(text: str, kind: type = OtterParams):

@@ -29,7 +29,7 @@ from services.twin.otter_params import OtterParams
 from services.twin.shafts import restart_clock, set_command, shaft_columns, take_mean_thrust
 from services.twin.thrust import SIDES
 
-Status = Literal["warming_up", "ok", "no_excitation", "reset"]
+Status = Literal["warming_up", "ok", "no_excitation", "reset", "hull_out_of_range"]
 
 MAX_SOG_MPS = 30.0
 MAX_RPM = 3000.0  # a command beyond this is garbage, not a fast motor (the Otter saturates ~993)
@@ -38,6 +38,13 @@ MAX_COMMAND_LEAD_S = 60.0  # a command dated further ahead of the newest fix is 
 # No receiver resolves time finer than this; closer fixes are one instant (and a gap near 1e-154
 # s would underflow the inputs' backward difference, which divides by the gap squared).
 MIN_FIX_GAP_S = 1e-6
+# A course held below the COG speed floor is no measurement: the fix adds this variance to the
+# course row (rad^2; an innovation is wrapped into (-pi, pi], so its weight is nil) rather than
+# dropping the row, which would change the program's shape per fix.
+HELD_COURSE_VAR_RAD2 = 1e4
+# Beyond the speeds its hull was learned at (by more than this), the surge drag is extrapolated:
+# a mismatch there reads as a common loss, so the common loss is not judged (``hull_out_of_range``).
+HULL_SPEED_MARGIN_MPS = 0.15
 
 # Tuning at GNSS rates (DESIGN 3.3b): R from receiver noise (1 m, 0.05 m/s, 1 deg), Q small,
 # lambda 0.985, no online adaptation (it lets R grow without bound). A direction counts as
@@ -67,6 +74,10 @@ class TwinConfig:
     flat_earth: bool = False  # the paper's eqs 27-28 instead of WGS-84 (with origin=None)
     warmup_fixes: int = 3  # fixes after a (re)start before the estimate counts (the inputs need 3)
     warmup_s: float = 15.0  # and vessel seconds: about one forgetting window (1 / (1 - 0.985) fixes at 5 Hz)
+    # A propeller's estimate is judged once the information the filter holds on it pins its
+    # loss to this 1-sigma, whatever the last step showed (a vessel crawling with a dead
+    # propeller excites little, yet what it learned before still holds: the guard keeps it).
+    trust_std: float = 0.1
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -91,11 +102,11 @@ class Estimate:
     low_speed: bool  # below the COG speed floor: course held
     loss: dict[str, float]  # per propeller ("port", "stbd"); theta itself for the otter model
     loss_std: dict[str, float]
-    side_excited: dict[str, bool]  # enough recent excitation to judge that propeller
+    side_excited: dict[str, bool]  # judged: the filter pins that propeller's loss (TwinConfig.trust_std)
     side_excitation: dict[str, float]  # smoothed excitation per propeller (see Twin.side_excitation)
 
 
-STATUSES: tuple[Status, ...] = ("warming_up", "ok", "no_excitation", "reset")  # FedFixes.status codes
+STATUSES: tuple[Status, ...] = ("warming_up", "ok", "no_excitation", "reset", "hull_out_of_range")  # FedFixes codes
 HULL_FIELDS = OtterParams.__struct_fields__
 
 
@@ -268,6 +279,8 @@ class TwinGroup:
             self.inputs, s, t, sog_mps[ok], np.radians(cog_deg[ok]), self.config.inputs
         )
         u = self._step_inputs(s, t, a, r, hull, None if inputs is None else (inputs[0][ok], inputs[1][ok]))
+        r_extra = np.zeros((len(s), self.bank.m))
+        r_extra[:, self.model.angle_states[: self.bank.m]] = np.where(low_speed, HELD_COURSE_VAR_RAD2, 0.0)[:, None]
         if commands is not None:
             given = commands[1][ok]
             set_command(self.shafts, s[given], t[given], commands[0][ok][given], self._hull(s[given]))
@@ -280,7 +293,7 @@ class TwinGroup:
         cols.t_start[s] = np.where(started, t, cols.t_start[s])
         dt = t - cols.t_last[s]  # nan after no fix: only on a (re)start, which is not stepped
         cols.t_last[s] = t
-        return self._finish(reasons, details, ok, s, t, y, u, dt, low_speed, started)
+        return self._finish(reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started)
 
     def _validate(self, slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands):
         """Code into FIX_REASONS per row (0: accepted). Checks each fix alone,
@@ -345,7 +358,7 @@ class TwinGroup:
         supplied = saturate(inputs[0], np.array([cfg.a_max_mps2, cfg.r_max_radps]))
         return np.where(inputs[1][:, None], supplied, u)
 
-    def _finish(self, reasons, details, ok, s, t, y, u, dt, low_speed, started) -> FedFixes:
+    def _finish(self, reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started) -> FedFixes:
         """Step the fixes that continue a history and gather every accepted fix's estimate."""
         bank, cols, cfg = self.bank, self.cols, self.config
         status = np.zeros(len(s), np.int64)  # warming_up, also on a (re)start: nothing stepped
@@ -353,20 +366,21 @@ class TwinGroup:
         step = np.flatnonzero(~started)
         if len(step):
             ss = s[step]
-            result = bank.step(ss, y[step], u[step], dt[step])
+            result = bank.step(ss, y[step], u[step], dt[step], r_extra[step])
             excited[step] = result.excited
             reset = result.reset
             cols.resets[ss[reset]] += 1
             cols.fixes_since_start[ss[reset]], cols.t_start[ss[reset]] = 1, t[step][reset]
             warm = (cols.fixes_since_start[ss] >= cfg.warmup_fixes) & (t[step] - cols.t_start[ss] >= cfg.warmup_s)
-            status[step] = np.where(reset, 3, np.where(warm, np.where(result.frozen | low_speed[step], 2, 1), 0))
+            stepped = np.where(result.frozen | low_speed[step], 2, 1)
+            stepped = np.where(self._outside_hull(ss, bank.x[ss, 2]), 4, stepped)
+            status[step] = np.where(reset, 3, np.where(warm, stepped, 0))
         theta, std, level = bank.theta[s], bank.theta_std(s), bank.excitation[s]
-        enough = level >= bank.config.excitation_min
         if self.otter:
-            loss, loss_std, seen = theta, std, enough
+            loss, loss_std, seen = theta, std, np.ones(theta.shape, bool)
         else:
             loss, loss_std, seen = self._kinematic_losses(theta, std, u, bank.x[s, 2], self._hull(s))
-            seen &= enough.all(axis=1)[:, None]
+        judged = np.isin(status, (1, 2, 4))[:, None] & (loss_std <= cfg.trust_std)
         return FedFixes(
             model=self.model,
             reason=reasons,
@@ -383,7 +397,7 @@ class TwinGroup:
             low_speed=low_speed,
             loss=loss,
             loss_std=loss_std,
-            side_excited=seen & (status == 1)[:, None],
+            side_excited=seen & judged,
             side_excitation=self.side_excitation(level),
         )
 
@@ -392,6 +406,13 @@ class TwinGroup:
         theta's own for the otter model; for the kinematic model both sides rest on both
         directions, so the weaker one."""
         return level if self.otter else np.repeat(level.min(axis=1)[:, None], 2, axis=1)
+
+    def _outside_hull(self, slots, speed_mps) -> np.ndarray:
+        """Whether each vessel runs beyond the speeds its hull was learned at."""
+        hull = self._hull(slots)
+        return (speed_mps < hull.u_min_mps - HULL_SPEED_MARGIN_MPS) | (
+            speed_mps > hull.u_max_mps + HULL_SPEED_MARGIN_MPS
+        )
 
     @staticmethod
     def _kinematic_losses(theta, std, u, speed, hull):
