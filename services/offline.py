@@ -221,12 +221,13 @@ def _print_report(vessel, path, report, result, rejected: dict) -> None:
     if result.calibration:
         print(result.calibration.summary())
     for side, s in result.sides.items():
+        raw = f"raw max {s['raw_loss_max']:+.3f} (unjudged estimates included, never alerted on)"
         if s["loss_final"] is None:
-            print(f"{side:5s}: no excited estimate: cannot judge this propeller")
+            print(f"{side:5s}: no judged estimate: cannot judge this propeller; {raw}")
             continue
         print(
-            f"{side:5s}: loss {s['loss_final']:+.3f} (median of last 30 s), max {s['loss_max']:+.3f},"
-            f" excitation {s['excitation_final']:.3g}"
+            f"{side:5s}: judged loss {s['loss_final']:+.3f} (median of last 30 s), judged max {s['loss_max']:+.3f}"
+            f" ({s['judged_share']:.0%} of estimates judged); {raw}; excitation {s['excitation_final']:.3g}"
         )
     if not result.alerts:
         print("alerts: none")

@@ -62,7 +62,13 @@ def test_analyze_json_reports_the_port_loss_and_its_alert(logs):
     assert report["duration_s"] == pytest.approx(149.8, abs=0.01)
     assert report["sides"]["port"]["loss_final"] == pytest.approx(0.3, abs=0.05)
     assert abs(report["sides"]["stbd"]["loss_final"]) < 0.08
-    assert set(report["sides"]["port"]) == {"loss_final", "loss_max", "excitation_final"}
+    assert set(report["sides"]["port"]) == {
+        "loss_final",
+        "loss_max",
+        "judged_share",
+        "raw_loss_max",
+        "excitation_final",
+    }
     port_alerts = [a for a in report["alerts"] if a["side"] == "port"]
     assert port_alerts and port_alerts[0]["kind"] == "propeller_loss" and port_alerts[0]["level"] == "warning"
     assert not [a for a in report["alerts"] if a["side"] == "stbd"]

@@ -172,8 +172,10 @@ def analyze(
 
 
 def _summarise(trace: list[TracePoint], twin: Twin) -> dict:
-    """Per side: the median loss over the last 30 s of judged estimates, the largest judged
-    value, and the last excitation; None where nothing could be judged."""
+    """Per side, of the judged estimates (those the alert rule takes): the median loss over the
+    last 30 s, the largest, and the share of estimates judged (None where nothing was); and,
+    apart, the largest raw estimate, unjudged ones included (what the filter said while it
+    could not tell), and the last excitation."""
     sides = {}
     t_end = trace[-1].estimate.t_s
     for side in SIDES:
@@ -182,6 +184,8 @@ def _summarise(trace: list[TracePoint], twin: Twin) -> dict:
         sides[side] = {
             "loss_final": float(np.median(final)) if final else None,
             "loss_max": max((getattr(e, f"{side}_loss") for e in judged), default=None),
+            "judged_share": len(judged) / len(trace),
+            "raw_loss_max": max(getattr(p.estimate, f"{side}_loss") for p in trace),
             "excitation_final": twin.side_excitation()[side],
         }
     return sides

@@ -380,7 +380,11 @@ class TwinGroup:
             loss, loss_std, seen = theta, std, np.ones(theta.shape, bool)
         else:
             loss, loss_std, seen = self._kinematic_losses(theta, std, u, bank.x[s, 2], self._hull(s))
-        judged = np.isin(status, (1, 2, 4))[:, None] & (loss_std <= cfg.trust_std)
+        # judged once theta is pinned: the otter's theta is the propellers'; both sides of the
+        # kinematic model rest on both of its directions (its loss_std, propagated through the
+        # mapping, is small wherever the mapping ignores theta, which is no knowledge of it)
+        trusted = std <= cfg.trust_std
+        judged = np.isin(status, (1, 2, 4))[:, None] & (trusted if self.otter else trusted.all(axis=1)[:, None])
         return FedFixes(
             model=self.model,
             reason=reasons,
