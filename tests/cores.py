@@ -5,11 +5,17 @@ from services.twin.estimate_message import fault_estimate
 
 
 def estimate(
-    t_s: float, port: float = 0.0, stbd: float = 0.0, vessel: str = "v1", excited: bool = True, **context
+    t_s: float,
+    port: float = 0.0,
+    stbd: float = 0.0,
+    vessel: str = "v1",
+    excited: bool = True,
+    status: str = "ok",
+    **context,
 ) -> FaultEstimate:
     """A FaultEstimate of these losses as the estimator makes one (well excited unless told)."""
     pair = (excited, excited)
-    return fault_estimate(vessel, t_s, "otter", "ok", (port, stbd), (0.01, 0.01), pair, (1e4, 1e4), **context)
+    return fault_estimate(vessel, t_s, "otter", status, (port, stbd), (0.01, 0.01), pair, (1e4, 1e4), **context)
 
 
 def ingest_fix(core, key: str, payload: bytes, encoding: str, wall_s: float) -> None:

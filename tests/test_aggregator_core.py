@@ -63,6 +63,15 @@ def test_a_loss_on_both_sides_is_efficiency_not_a_propeller(journal):
     }
 
 
+def test_beyond_the_hulls_learned_speeds_a_common_loss_is_not_judged_a_one_sided_one_is(journal):
+    # out there a drag mismatch reads as a loss on both sides: only the one-sided part is judged
+    out = feed(AggregatorCore(journal), [(0.45, 0.2)] * 12, status="hull_out_of_range")
+    assert {(a.kind, a.side, a.level, a.state) for a in out} == {
+        ("propeller_loss", "port", "warning", "pending"),
+        ("propeller_loss", "port", "warning", "firing"),
+    }
+
+
 def test_a_dip_before_for_s_cancels_and_without_excitation_nothing_fires(journal):
     core = AggregatorCore(journal)
     out = feed(core, [(0.3, 0.0)] * 5 + [(0.0, 0.0)] + [(0.3, 0.0)] * 5)

@@ -7,6 +7,7 @@ import pytest
 
 from services.twin.geodesy import NedOrigin
 from services.twin.models import KinematicModel, plant_step
+from services.twin.otter_params import OtterParams
 from services.twin.twin import FixRejected, Twin, TwinConfig
 
 ORIGIN = NedOrigin(63.43, 10.40)
@@ -179,3 +180,42 @@ def test_the_thrust_over_an_immense_gap_is_the_settled_thrust_not_an_overflow():
     assert math.isfinite(est.inputs["thrust_port_n"]) and est.inputs["thrust_port_n"] == pytest.approx(
         settled, rel=1e-6
     )
+
+
+def spin_on_the_spot(twin, seconds=60.0, seed=2):
+    """A vessel turning on the spot: propellers opposed, speed near 0, COG meaningless noise."""
+    rng = np.random.default_rng(seed)
+    lat, lon = ORIGIN.lat0_deg, ORIGIN.lon0_deg
+    for k in range(1, round(5 * seconds)):
+        est = twin.feed(0.2 * k, lat, lon, abs(rng.normal(0.0, 0.05)), rng.uniform(0.0, 360.0), commands=(300, -300))
+    return est
+
+
+@pytest.mark.parametrize("held_course_var", [None, 0.0])
+def test_a_vessel_turning_on_the_spot_does_not_push_theta(monkeypatch, held_course_var):
+    # Below the COG floor the course is held: fed as a measurement it says "not turning" while
+    # the opposed propellers say "turning", and the difference of the losses takes the blame.
+    # The held course adds HELD_COURSE_VAR_RAD2 to its row instead; with 0 (the old way) both
+    # losses go past 0.8.
+    if held_course_var is not None:
+        monkeypatch.setattr("services.twin.twin.HELD_COURSE_VAR_RAD2", held_course_var)
+    est = spin_on_the_spot(Twin(TwinConfig(model="otter")))
+    assert est.low_speed
+    pushed = max(abs(v) for v in est.theta.values())  # what is left: the surge row's own word
+    if held_course_var is None:
+        assert pushed < 0.15
+    else:
+        assert pushed > 0.5
+
+
+def test_beyond_the_speeds_its_hull_was_learned_at_the_twin_says_so():
+    hull = OtterParams(u_min_mps=1.3, u_max_mps=1.7)
+    speeds = {}
+    for sog, rpm in ((1.5, 730.0), (0.8, 520.0)):
+        twin = Twin(TwinConfig(model="otter", hull=hull, warmup_s=1.0))
+        for k in range(1, 60):
+            north = 0.2 * k * sog
+            lat, lon = ORIGIN.to_geodetic(north, 0.0)
+            est = twin.feed(0.2 * k, float(lat), float(lon), sog, 0.0, commands=(rpm, rpm))
+        speeds[sog] = est.status
+    assert speeds == {1.5: "ok", 0.8: "hull_out_of_range"}
