@@ -1,18 +1,21 @@
 """3-DOF Otter plant (surge, sway, yaw) for the simulator, integrated with RK4.
 
-M nu_r' + C(nu_r) nu_r + D(nu_r) nu_r = tau, with nu_r = nu - nu_c the velocity through the
-water (a constant current nu_c in NED), M = diag(m11, m22, m33) and, for a diagonal M,
+M nu_r' + C(nu_r) nu_r + D(nu_r) nu_r = tau + tau_ext, with nu_r = nu - nu_c the velocity through
+the water (a constant current nu_c in NED), M = diag(m11, m22, m33) and, for a diagonal M,
     C(nu) nu = (-m22 v r,  m11 u r,  (m22 - m11) u v)
-    D(nu) nu = (d_u u,  d_v v + d_vv |v| v,  d_r r + d_rr |r| r)
+    D(nu) nu = (d_u u + d_uu |u| u,  d_v v + d_vv |v| v,  d_r r + d_rr |r| r)
 tau = (T_port + T_stbd, 0, l (T_port - T_stbd)), each thrust (1 - loss) k n|n| from a shaft
-speed that lags its command (first order). eta' = R(psi) nu_r + v_c.
-State s = (N, E, psi, u_r, v_r, r, n_port, n_stbd); scalar floats, one vessel.
+speed that lags its command (first order); tau_ext = (X, Y, N) the sea's (services/sim/sea.py).
+eta' = R(psi) nu_r + v_c. State s = (N, E, psi, u_r, v_r, r, n_port, n_stbd): an array (8,) for
+one vessel or (8, V) for a fleet, whose parameters are then ``stacked`` arrays (V,).
 """
 
 import math
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import msgspec
+import numpy as np
 
 from services.twin.otter_params import OtterParams
 
@@ -22,6 +25,8 @@ class OtterPlantParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     m22_kg: float = 162.5  # sway mass incl. added mass (Y_vdot = -1.5 x 55 kg)
     d_v_nspm: float = 162.5  # linear sway damping (sway time constant 1 s)
     d_vv_ns2pm2: float = 133.0  # cross-flow drag, 0.5 rho Cd L T with Cd 1, T 0.13 m
+    # quadratic surge drag: 0 is the twin's linear hull; a real one has ~15-25 (the evaluation's)
+    d_uu_ns2pm2: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,50 +40,82 @@ class Current:
         return self.speed_mps * math.cos(angle), self.speed_mps * math.sin(angle)
 
 
-def _thrust(n: float, k_fwd: float, k_rev: float) -> float:
-    return (k_fwd if n >= 0.0 else k_rev) * n * abs(n)
+def stacked(structs: list[msgspec.Struct]) -> SimpleNamespace:
+    """V parameter Structs as one with an array (V,) per field (nested Structs likewise)."""
+    out = SimpleNamespace()
+    for name in structs[0].__struct_fields__:
+        values = [getattr(s, name) for s in structs]
+        setattr(out, name, stacked(values) if isinstance(values[0], msgspec.Struct) else np.array(values, float))
+    return out
 
 
-def derivatives(s, n_cmd, losses, p: OtterPlantParams, current: Current):
-    """ds/dt for state s, shaft commands (port, stbd) rad/s and losses (port, stbd)."""
-    _, _, _, u, v, r, n_p, n_s = s
-    h = p.hull
-    t_p = (1.0 - losses[0]) * _thrust(n_p, h.k_fwd, h.k_rev)
-    t_s = (1.0 - losses[1]) * _thrust(n_s, h.k_fwd, h.k_rev)
-    v_north, v_east = ground_velocity(s, current)
-    du = (t_p + t_s + p.m22_kg * v * r - h.d_u_nspm * u) / h.m11_kg
-    dv = (-h.m11_kg * u * r - p.d_v_nspm * v - p.d_vv_ns2pm2 * abs(v) * v) / p.m22_kg
-    dr = (
-        h.lever_m * (t_p - t_s) - (p.m22_kg - h.m11_kg) * u * v - h.d_r_nms * r - h.d_rr_nms2 * abs(r) * r
-    ) / h.m33_kgm2
-    return (
-        v_north,
-        v_east,
-        r,
-        du,
-        dv,
-        dr,
-        (n_cmd[0] - n_p) / h.shaft_tau_s,
-        (n_cmd[1] - n_s) / h.shaft_tau_s,
-    )
+_CROSS = ([1, 0, 0], [2, 2, 1])  # the Coriolis products v r, u r, u v
 
 
-def rk4_step(s, n_cmd, losses, p: OtterPlantParams, current: Current, dt_s: float):
-    """One RK4 step with the commands and losses held over dt."""
+class Plant:
+    """The dynamics of V Otters, one OtterPlantParams and one Current each, on states (8, V):
+    the equations above as coefficient arrays (3, V) per term, so a step costs the same number
+    of numpy operations for one vessel or a hundred."""
 
-    def shifted(k, scale):
-        return tuple(a + scale * b for a, b in zip(s, k))
+    def __init__(self, params: list[OtterPlantParams], currents: list[Current]) -> None:
+        p = stacked(params)
+        h = p.hull
+        m = np.array([h.m11_kg, p.m22_kg, h.m33_kgm2])
+        self.hull = h
+        self._linear = -np.array([h.d_u_nspm, p.d_v_nspm, h.d_r_nms]) / m
+        self._quadratic = -np.array([p.d_uu_ns2pm2, p.d_vv_ns2pm2, h.d_rr_nms2]) / m
+        self._coriolis = np.array([p.m22_kg, -h.m11_kg, h.m11_kg - p.m22_kg]) / m
+        self._thrust_sum, self._thrust_diff = 1.0 / h.m11_kg, h.lever_m / h.m33_kgm2
+        self._force = 1.0 / m
+        self._shaft_rate = 1.0 / h.shaft_tau_s
+        self._current = [np.array(c) for c in zip(*(c.north_east_mps for c in currents))]
 
-    k1 = derivatives(s, n_cmd, losses, p, current)
-    k2 = derivatives(shifted(k1, 0.5 * dt_s), n_cmd, losses, p, current)
-    k3 = derivatives(shifted(k2, 0.5 * dt_s), n_cmd, losses, p, current)
-    k4 = derivatives(shifted(k3, dt_s), n_cmd, losses, p, current)
-    return tuple(a + dt_s / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4))
+    def derivatives(self, s, n_cmd, losses, force_n=None):
+        """ds/dt for states s, shaft commands (2, V) rad/s, losses (2, V) and the sea's forces
+        (X N, Y N, N N m) (3, V) in the body frame (None: none)."""
+        nu, shafts = s[3:6], s[6:8]
+        squared = s[3:8] * np.abs(s[3:8])  # |u| u, |v| v, |r| r, n_p |n_p|, n_s |n_s|
+        # thrust_n's law (services/twin/thrust.py) on the n|n| above
+        t_p, t_s = (1.0 - losses) * np.where(shafts >= 0.0, self.hull.k_fwd, self.hull.k_rev) * squared[3:5]
+        d_nu = self._linear * nu + self._quadratic * squared[0:3] + self._coriolis * (nu[_CROSS[0]] * nu[_CROSS[1]])
+        d_nu[0] += self._thrust_sum * (t_p + t_s)
+        d_nu[2] += self._thrust_diff * (t_p - t_s)
+        if force_n is not None:
+            d_nu += self._force * force_n
+        out = np.empty_like(s)
+        out[0:2] = self.ground_velocity(s)
+        out[2] = s[5]
+        out[3:6] = d_nu
+        out[6:8] = (n_cmd - shafts) * self._shaft_rate
+        return out
+
+    def step(self, s, n_cmd, losses, dt_s: float, force_n=None):
+        """One RK4 step with the commands, losses and sea forces held over dt."""
+        k1 = self.derivatives(s, n_cmd, losses, force_n)
+        k2 = self.derivatives(s + 0.5 * dt_s * k1, n_cmd, losses, force_n)
+        k3 = self.derivatives(s + 0.5 * dt_s * k2, n_cmd, losses, force_n)
+        k4 = self.derivatives(s + dt_s * k3, n_cmd, losses, force_n)
+        return s + dt_s / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
+
+    def ground_velocity(self, s):
+        """(north, east) velocity over ground (2, V), m/s: R(psi) nu_r + v_c."""
+        c, si = np.cos(s[2]), np.sin(s[2])
+        u, v = s[3], s[4]
+        return np.array((c * u - si * v + self._current[0], si * u + c * v + self._current[1]))
 
 
-def ground_velocity(s, current: Current) -> tuple[float, float]:
-    """(north, east) velocity over ground, m/s: R(psi) nu_r + v_c."""
-    psi, u, v = s[2], s[3], s[4]
-    c, si = math.cos(psi), math.sin(psi)
-    v_cn, v_ce = current.north_east_mps
-    return c * u - si * v + v_cn, si * u + c * v + v_ce
+def _one(s, n_cmd, losses, force_n):
+    """One vessel's arguments as a fleet of one's."""
+    column = [np.asarray(a, dtype=float)[:, None] for a in (s, n_cmd, losses)]
+    return (*column, None if force_n is None else np.asarray(force_n, dtype=float)[:, None])
+
+
+def derivatives(s, n_cmd, losses, p: OtterPlantParams, current: Current, force_n=None):
+    """ds/dt of one vessel: state (8,), commands and losses (port, stbd), sea forces (3,) or None."""
+    return Plant([p], [current]).derivatives(*_one(s, n_cmd, losses, force_n))[:, 0]
+
+
+def rk4_step(s, n_cmd, losses, p: OtterPlantParams, current: Current, dt_s: float, force_n=None):
+    """One vessel's RK4 step (see Plant.step)."""
+    s, n_cmd, losses, force_n = _one(s, n_cmd, losses, force_n)
+    return Plant([p], [current]).step(s, n_cmd, losses, dt_s, force_n)[:, 0]

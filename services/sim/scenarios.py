@@ -2,8 +2,8 @@
 
 Fault specs (one per --fault): ``SIDE:LOSS@START`` a step, ``SIDE:ramp:LOSS@START-END`` a
 linear ramp, ``SIDE:pulse:LOSS@START-END/PERIOD`` intermittent (on for half of each period),
-``SIDE:dead@START`` a dead propeller (loss 1.0). SIDE is port or stbd; times in seconds from
-the start of the run.
+``SIDE:dead@START`` a dead propeller (loss 1.0). SIDE is port, stbd or both (fouling of both
+propellers, e.g. both:ramp:0.25@60-1860); times in seconds from the start of the run.
 """
 
 import csv
@@ -11,6 +11,8 @@ import io
 import math
 import re
 from dataclasses import dataclass
+
+import numpy as np
 
 from services.twin.thrust import SIDES
 
@@ -24,19 +26,19 @@ class Fault:
     kind: str = "step"  # step | ramp | pulse
     period_s: float = 0.0
 
-    def loss_at(self, t_s: float) -> float:
-        if t_s < self.start_s:
-            return 0.0
+    def loss_at(self, t_s):
+        """The loss at t_s, a time or an array of them."""
+        t = np.asarray(t_s, dtype=float)
         if self.kind == "ramp":
-            return self.loss * min(1.0, (t_s - self.start_s) / (self.end_s - self.start_s))
+            return self.loss * np.clip((t - self.start_s) / (self.end_s - self.start_s), 0.0, 1.0)
+        on = t >= self.start_s
         if self.kind == "pulse":
-            on = t_s < self.end_s and (t_s - self.start_s) % self.period_s < 0.5 * self.period_s
-            return self.loss if on else 0.0
-        return self.loss
+            on &= (t < self.end_s) & ((t - self.start_s) % self.period_s < 0.5 * self.period_s)
+        return np.where(on, self.loss, 0.0)
 
 
 _SPEC = re.compile(
-    r"^(?P<side>port|stbd):(?:(?P<kind>ramp|pulse):)?(?P<loss>dead|[0-9.]+)@(?P<start>[0-9.]+)"
+    r"^(?P<side>port|stbd|both):(?:(?P<kind>ramp|pulse):)?(?P<loss>dead|[0-9.]+)@(?P<start>[0-9.]+)"
     r"(?:-(?P<end>[0-9.]+))?(?:/(?P<period>[0-9.]+))?$"
 )
 
@@ -46,7 +48,7 @@ def parse_fault(spec: str) -> Fault:
     if not match:
         raise ValueError(
             f"bad fault spec {spec!r}: want e.g. port:0.3@60, stbd:ramp:0.4@30-90, port:pulse:0.5@60-120/10,"
-            " port:dead@60"
+            " port:dead@60, both:ramp:0.25@60-1860"
         )
     g = match.groupdict()
     kind = g["kind"] or "step"
@@ -64,11 +66,13 @@ def parse_fault(spec: str) -> Fault:
     return Fault(g["side"], loss, start, float(g["end"] or math.inf), kind, float(g["period"] or 0.0))
 
 
-def losses_at(faults: list[Fault], t_s: float) -> tuple[float, float]:
-    """(port, stbd) loss; faults on one side combine as 1 - prod(1 - loss)."""
-    remaining = {side: 1.0 for side in SIDES}
+def losses_at(faults: list[Fault], t_s):
+    """(port, stbd) loss at t_s (a time or an array); faults on one side combine as
+    1 - prod(1 - loss), a fault on "both" counts on each."""
+    remaining = {side: np.ones(np.shape(t_s)) for side in SIDES}
     for fault in faults:
-        remaining[fault.side] *= 1.0 - fault.loss_at(t_s)
+        for side in SIDES if fault.side == "both" else (fault.side,):
+            remaining[side] = remaining[side] * (1.0 - fault.loss_at(t_s))
     return 1.0 - remaining["port"], 1.0 - remaining["stbd"]
 
 
@@ -90,6 +94,22 @@ def s_turn_path(
     return points
 
 
+def lawnmower_path(
+    course_deg: float = 45.0, leg_m: float = 400.0, spacing_m: float = 40.0, legs: int = 6
+) -> list[tuple[float, float]]:
+    """A survey pattern: ``legs`` parallel legs along the course and back, each spacing_m to the
+    right of the last, joined by short legs across (two 90-degree turns: a 180-degree turn)."""
+    if legs < 1 or leg_m <= 0.0 or spacing_m <= 0.0:
+        raise ValueError("a lawnmower needs legs >= 1 and positive leg length and spacing")
+    c, s = math.cos(math.radians(course_deg)), math.sin(math.radians(course_deg))
+    points = []
+    for i in range(legs):
+        across = i * spacing_m
+        for along in (0.0, leg_m) if i % 2 == 0 else (leg_m, 0.0):
+            points.append((along * c - across * s, along * s + across * c))
+    return points
+
+
 def waypoints_from_csv(text: str) -> list[tuple[float, float]]:
     """Waypoints from CSV text with a header naming north_m,east_m (metres from the start)."""
     rows = list(csv.DictReader(io.StringIO(text)))
@@ -102,4 +122,4 @@ def waypoints_from_csv(text: str) -> list[tuple[float, float]]:
     return points
 
 
-SCENARIOS = {"straight": straight_path, "s-turn": s_turn_path}
+SCENARIOS = {"straight": straight_path, "s-turn": s_turn_path, "lawnmower": lawnmower_path}

@@ -1,11 +1,13 @@
 """Closed-loop Otter runs sampled by a GNSS receiver model: the project's own test bench.
 
-``simulate`` steps the plant with RK4 at ``dt_s`` (<= 0.02 s), the autopilot every step, and
-samples fixes at the receiver rate with white position/SOG/COG noise, an optional random-walk
-position error, dropouts and timestamp jitter. The log it returns has the columns
-``propwatch analyze`` reads (t_s, lat_deg, lon_deg, sog_mps, cog_deg, port_rpm_cmd,
-stbd_rpm_cmd) plus the truth (port_loss_true, stbd_loss_true, heading_deg_true).
-Deterministic for a given seed.
+``simulate_fleet`` steps V vessels together, every state an array (V,): the plant with RK4 at
+``dt_s`` (<= 0.02 s, the same for all), the autopilot every step, the sea's forces held over
+each step; it samples each vessel's track at its receiver's rate (as it was latency_s before
+the fix's date) and hands it to the receiver model (services/sim/receiver.py). Each vessel's
+log has the columns ``propwatch analyze`` reads (t_s, lat_deg, lon_deg, sog_mps, cog_deg,
+port_rpm_cmd, stbd_rpm_cmd) plus the truth (port_loss_true, stbd_loss_true, heading_deg_true),
+lost fixes left out. Its noise comes from its own seed, so a vessel's log is the same alone or
+in any batch. ``simulate`` is a fleet of one.
 """
 
 import math
@@ -14,10 +16,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.sim.otter_control import LineOfSight, OtterAutopilot
-from services.sim.otter_plant import Current, OtterPlantParams, ground_velocity, rk4_step
+from services.sim.otter_plant import Current, OtterPlantParams, Plant
+from services.sim.receiver import GnssModel, receive
 from services.sim.scenarios import Fault, losses_at
+from services.sim.sea import CHUNK_STEPS, SEA_STATES, Sea, SeaState
 from services.twin.geodesy import NedOrigin
 from services.twin.thrust import RPM_PER_RADPS
+
+__all__ = ["LOG_COLUMNS", "GnssModel", "SimConfig", "simulate", "simulate_fleet"]
 
 LOG_COLUMNS = (
     "t_s",
@@ -34,23 +40,14 @@ LOG_COLUMNS = (
 
 
 @dataclass(frozen=True, slots=True)
-class GnssModel:
-    rate_hz: float = 5.0
-    position_sigma_m: float = 1.0
-    sog_sigma_mps: float = 0.05
-    cog_sigma_deg: float = 1.0
-    random_walk_m_per_sqrt_s: float = 0.0
-    dropout_probability: float = 0.0
-    time_jitter_s: float = 0.0
-
-
-@dataclass(frozen=True, slots=True)
 class SimConfig:
     waypoints: list[tuple[float, float]]
     duration_s: float = 600.0
     speed_mps: float = 1.5
+    leg_speeds_mps: tuple[float, ...] = ()  # leg i at leg_speeds_mps[i % len]; empty: speed_mps throughout
     faults: list[Fault] = field(default_factory=list)
     current: Current = Current()
+    sea: SeaState = SEA_STATES["calm"]
     plant: OtterPlantParams = OtterPlantParams()
     gnss: GnssModel = GnssModel()
     origin: NedOrigin = NedOrigin(63.4305, 10.3951)
@@ -63,44 +60,102 @@ class SimConfig:
             raise ValueError(f"integration step must be in (0, 0.02] s, got {self.dt_s}")
         if not (self.duration_s > 0.0 and self.gnss.rate_hz > 0.0):
             raise ValueError("duration and GNSS rate must be > 0")
+        if any(not s > 0.0 for s in self.leg_speeds_mps):
+            raise ValueError("leg speeds must be > 0")
+
+    @property
+    def speeds_mps(self) -> tuple[float, ...]:
+        return self.leg_speeds_mps or (self.speed_mps,)
+
+
+class _Track:
+    """Each vessel's truth at its fix steps (every steps_per_fix from 0, below its n_steps): the
+    commands, losses and heading of the step, and the track latency steps before it."""
+
+    def __init__(self, configs: list[SimConfig], n_steps: np.ndarray) -> None:
+        dt = configs[0].dt_s
+        self.every = np.array([max(1, round(1.0 / (c.gnss.rate_hz * dt))) for c in configs])
+        self.lag = np.array([round(c.gnss.latency_s / dt) for c in configs])
+        self.n_steps, self.fixes = n_steps, -(-n_steps // self.every)
+        self.offset = np.concatenate(([0], np.cumsum(self.fixes)[:-1]))
+        self.at_fix = np.zeros((5, self.fixes.sum()))  # port and stbd commands and losses, heading
+        self.before = np.zeros((4, self.fixes.sum()))  # north, east, v_north, v_east
+        self.period, self._due_at = math.lcm(*self.every.tolist()), {}
+
+    def _due(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """(vessels with a fix at this step, vessels whose fix is latency steps ahead), looked
+        up by the phase of the step in the common period of all fix schedules."""
+        phase = step % self.period
+        if phase not in self._due_at:
+            self._due_at[phase] = (
+                np.flatnonzero(phase % self.every == 0),
+                np.flatnonzero((phase + self.lag) % self.every == 0),
+            )
+        at_fix, before = self._due_at[phase]
+        if step + self.lag.max() >= self.n_steps.min():  # some vessels' runs end: no fix past them
+            at_fix, before = at_fix[step < self.n_steps[at_fix]], before[step + self.lag[before] < self.n_steps[before]]
+        return at_fix, before
+
+    def sample(self, step: int, state, n_cmd, losses, plant: Plant) -> None:
+        at_fix, before = self._due(step)
+        if at_fix.size:
+            at = self.offset[at_fix] + step // self.every[at_fix]
+            self.at_fix[:, at] = np.concatenate((n_cmd[:, at_fix], losses[:, at_fix], state[2:3, at_fix]))
+        if before.size:
+            at = self.offset[before] + (step + self.lag[before]) // self.every[before]
+            velocity = plant.ground_velocity(state)[:, before]
+            self.before[:, at] = np.concatenate((state[0:2, before], velocity))
+
+    def log(self, v: int, config: SimConfig, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        fixes = slice(self.offset[v], self.offset[v] + self.fixes[v])
+        step = np.arange(self.fixes[v]) * self.every[v]
+        seen = step >= self.lag[v]  # a fix dated before the run plus the latency saw nothing
+        (port, stbd, port_loss, stbd_loss, psi), track = self.at_fix[:, fixes][:, seen], self.before[:, fixes][:, seen]
+        got = receive(config.gnss, config.t0_s + step[seen] * config.dt_s, *track, rng)
+        columns = {
+            "t_s": got.t_s,
+            "sog_mps": got.sog_mps,
+            "cog_deg": got.cog_deg,
+            "port_rpm_cmd": port * RPM_PER_RADPS,
+            "stbd_rpm_cmd": stbd * RPM_PER_RADPS,
+            "port_loss_true": port_loss,
+            "stbd_loss_true": stbd_loss,
+            "heading_deg_true": np.degrees(psi) % 360.0,
+        }
+        log = {name: column[got.kept] for name, column in columns.items()}
+        log["lat_deg"], log["lon_deg"] = config.origin.to_geodetic(got.north_m[got.kept], got.east_m[got.kept])
+        return {name: log[name] for name in LOG_COLUMNS}
+
+
+def simulate_fleet(configs: list[SimConfig]) -> list[dict[str, np.ndarray]]:
+    """Run the closed loops of all configs together; each one's GNSS log as columns (LOG_COLUMNS)."""
+    if not configs:
+        return []
+    dt = configs[0].dt_s
+    if any(c.dt_s != dt for c in configs):
+        raise ValueError("simulate_fleet needs the same dt_s for every vessel")
+    rngs = [np.random.default_rng(c.seed).spawn(2) for c in configs]  # the sea's and the receiver's
+    plant = Plant([c.plant for c in configs], [c.current for c in configs])
+    path = LineOfSight(*(c.waypoints for c in configs))
+    autopilot = OtterAutopilot(plant.hull, path, [c.speeds_mps for c in configs])
+    sea = Sea([c.sea for c in configs], [sea_rng for sea_rng, _ in rngs], dt)
+    state = np.zeros((8, len(configs)))
+    state[0:2] = path.points[:, 0].T
+    state[2], state[3] = path.path_angle, autopilot.speed_setpoint()
+    n_steps = np.array([round(c.duration_s / dt) for c in configs])
+    track = _Track(configs, n_steps)
+    for step in range(n_steps.max()):
+        if step % CHUNK_STEPS == 0:  # the faults' losses over the next chunk of steps, (steps, 2, V)
+            t = (step + np.arange(CHUNK_STEPS)) * dt
+            chunk = np.stack([np.stack(losses_at(c.faults, t)) for c in configs], axis=-1).transpose(1, 0, 2)
+        losses = chunk[step % CHUNK_STEPS]
+        n_cmd = autopilot.command(state[0], state[1], state[2], state[3], state[5], dt)
+        force = sea.forces(state[2])
+        track.sample(step, state, n_cmd, losses, plant)
+        state = plant.step(state, n_cmd, losses, dt, force)
+    return [track.log(v, c, receiver_rng) for v, (c, (_, receiver_rng)) in enumerate(zip(configs, rngs))]
 
 
 def simulate(config: SimConfig) -> dict[str, np.ndarray]:
-    """Run the closed loop and return the GNSS log as columns (LOG_COLUMNS)."""
-    rng = np.random.default_rng(config.seed)
-    gnss, hull = config.gnss, config.plant.hull
-    (n0, e0), (n1, e1) = config.waypoints[0], config.waypoints[1]
-    state = (n0, e0, math.atan2(e1 - e0, n1 - n0), config.speed_mps, 0.0, 0.0, 0.0, 0.0)
-    autopilot = OtterAutopilot(hull, LineOfSight(list(config.waypoints)), config.speed_mps)
-    steps_per_fix = max(1, round(1.0 / (gnss.rate_hz * config.dt_s)))
-    walk = np.zeros(2)
-    rows = []
-    for k in range(round(config.duration_s / config.dt_s)):
-        t = k * config.dt_s
-        north, east, psi, u, _, r, _, _ = state
-        n_cmd = autopilot.command(north, east, psi, u, r, config.dt_s)
-        losses = losses_at(config.faults, t)
-        if k % steps_per_fix == 0:
-            walk += rng.normal(0.0, gnss.random_walk_m_per_sqrt_s * math.sqrt(steps_per_fix * config.dt_s), 2)
-            noise = rng.normal(0.0, 1.0, 4)  # drawn even for a dropped fix: same seed, same noise
-            jitter = rng.normal(0.0, gnss.time_jitter_s) if gnss.time_jitter_s > 0 else 0.0
-            if rng.random() >= gnss.dropout_probability:
-                v_north, v_east = ground_velocity(state, config.current)
-                rows.append(
-                    (
-                        config.t0_s + t + jitter,
-                        north + walk[0] + gnss.position_sigma_m * noise[0],
-                        east + walk[1] + gnss.position_sigma_m * noise[1],
-                        max(0.0, math.hypot(v_north, v_east) + gnss.sog_sigma_mps * noise[2]),
-                        (math.degrees(math.atan2(v_east, v_north)) + gnss.cog_sigma_deg * noise[3]) % 360.0,
-                        n_cmd[0] * RPM_PER_RADPS,
-                        n_cmd[1] * RPM_PER_RADPS,
-                        losses[0],
-                        losses[1],
-                        math.degrees(psi) % 360.0,
-                    )
-                )
-        state = rk4_step(state, n_cmd, losses, config.plant, config.current, config.dt_s)
-    log = dict(zip(LOG_COLUMNS, (np.array(col) for col in zip(*rows))))
-    log["lat_deg"], log["lon_deg"] = config.origin.to_geodetic(log.pop("lat_deg"), log.pop("lon_deg"))
-    return {name: log[name] for name in LOG_COLUMNS}
+    """Run one closed loop and return its GNSS log as columns (LOG_COLUMNS)."""
+    return simulate_fleet([config])[0]

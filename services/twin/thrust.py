@@ -19,7 +19,8 @@ def thrust_n(n_radps, k_fwd: float, k_rev: float):
 def shaft_speed_for_thrust(thrust, k_fwd: float, k_rev: float, n_max_radps: float):
     """The (saturated) shaft speed that gives a thrust: the inverse of ``thrust_n``."""
     k = np.where(thrust >= 0.0, k_fwd, k_rev)
-    return np.clip(np.sign(thrust) * np.sqrt(np.abs(thrust) / k), -n_max_radps, n_max_radps)
+    # minimum/maximum, not clip: clip costs ~5x more on the simulator's small arrays, every step
+    return np.minimum(np.maximum(np.sign(thrust) * np.sqrt(np.abs(thrust) / k), -n_max_radps), n_max_radps)
 
 
 def _integral_n2(n_end, d, tau_s, a_s, b_s, e_a, e_b):
