@@ -1,6 +1,7 @@
 """``propwatch simulate``, ``calibrate`` and ``analyze``: the twin over files, no network."""
 
 import csv
+import dataclasses
 import json
 import math
 import sys
@@ -13,8 +14,10 @@ from services.analysis.analyze import TRACE_COLUMNS, analyze, choose_model
 from services.logs import NoUsableFix, read_log
 from services.profile import VesselProfile, load_profile
 from services.sim.otter_plant import Current, OtterPlantParams
+from services.sim.receiver import RECEIVERS
 from services.sim.scenarios import SCENARIOS, parse_fault, waypoints_from_csv
-from services.sim.simulator import LOG_COLUMNS, GnssModel, SimConfig, simulate
+from services.sim.sea import SEA_STATES
+from services.sim.simulator import LOG_COLUMNS, SimConfig, simulate
 from services.twin.calibration import calibrate
 from services.twin.otter_params import OtterParams, params_from_toml, params_to_toml
 
@@ -60,20 +63,25 @@ def add_sim_options(sim) -> None:
         action="append",
         default=[],
         type=parse_fault,
-        help="e.g. port:0.3@60, stbd:ramp:0.4@30-90, port:pulse:0.5@60-120/10, stbd:dead@60",
+        help="e.g. port:0.3@60, stbd:ramp:0.4@30-90, port:pulse:0.5@60-120/10, stbd:dead@60, both:ramp:0.25@60-1860",
     )
     sim.add_argument("--current", type=_parse_current, default=Current(), help="SPEED@TOWARDS_DEG, e.g. 0.3@120")
     sim.add_argument(
         "--plant", help="TOML of the plant's parameters (OtterPlantParams), to simulate a hull unlike the book"
     )
-    sim.add_argument("--rate", type=float, default=5.0, help="GNSS rate, Hz")
-    gnss = GnssModel()
-    sim.add_argument("--pos-sigma", type=float, default=gnss.position_sigma_m, help="white position noise, m")
-    sim.add_argument("--sog-sigma", type=float, default=gnss.sog_sigma_mps, help="SOG noise, m/s")
-    sim.add_argument("--cog-sigma", type=float, default=gnss.cog_sigma_deg, help="COG noise, deg")
-    sim.add_argument("--random-walk", type=float, default=0.0, help="position random walk, m/sqrt(s)")
-    sim.add_argument("--dropout", type=float, default=0.0, help="probability a fix is lost")
-    sim.add_argument("--jitter", type=float, default=0.0, help="timestamp jitter sigma, s")
+    sim.add_argument("--sea", choices=sorted(SEA_STATES), default="calm", help="waves and wind (docs/simulator.md)")
+    sim.add_argument(
+        "--receiver", choices=sorted(RECEIVERS), default="ideal", help="GNSS receiver preset (docs/simulator.md)"
+    )
+    # each of these, given, overrides its field of the --receiver preset
+    sim.add_argument("--rate", type=float, help="GNSS rate, Hz (default: the --receiver preset's)")
+    sim.add_argument("--pos-sigma", type=float, help="white position noise, m")
+    sim.add_argument("--sog-sigma", type=float, help="white SOG noise, m/s")
+    sim.add_argument("--cog-sigma", type=float, help="white COG noise, deg")
+    sim.add_argument("--random-walk", type=float, help="position random walk, m/sqrt(s)")
+    sim.add_argument("--dropout", type=float, help="probability a fix is lost")
+    sim.add_argument("--jitter", type=float, help="timestamp jitter sigma, s")
+    sim.add_argument("--leg-speeds", type=_parse_speeds, default=(), help="speed set-point per leg, m/s, e.g. 1.5,0.8")
     sim.add_argument("--seed", type=int, default=0)
 
 
@@ -86,17 +94,36 @@ def sim_config(args) -> SimConfig:
         faults=args.fault,
         current=args.current,
         plant=_hull(args.plant, OtterPlantParams),
-        gnss=GnssModel(
-            rate_hz=args.rate,
-            position_sigma_m=args.pos_sigma,
-            sog_sigma_mps=args.sog_sigma,
-            cog_sigma_deg=args.cog_sigma,
-            random_walk_m_per_sqrt_s=args.random_walk,
-            dropout_probability=args.dropout,
-            time_jitter_s=args.jitter,
+        sea=SEA_STATES[args.sea],
+        gnss=dataclasses.replace(
+            RECEIVERS[args.receiver],
+            **{field: value for field, value in _receiver_overrides(args).items() if value is not None},
         ),
+        leg_speeds_mps=args.leg_speeds,
         seed=args.seed,
     )
+
+
+def _receiver_overrides(args) -> dict:
+    return {
+        "rate_hz": args.rate,
+        "position_sigma_m": args.pos_sigma,
+        "sog_sigma_mps": args.sog_sigma,
+        "cog_sigma_deg": args.cog_sigma,
+        "random_walk_m_per_sqrt_s": args.random_walk,
+        "dropout_probability": args.dropout,
+        "time_jitter_s": args.jitter,
+    }
+
+
+def _parse_speeds(text: str) -> tuple[float, ...]:
+    try:
+        speeds = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"bad leg speeds {text!r}: want m/s separated by commas, e.g. 1.5,0.8") from None
+    if not all(math.isfinite(v) and 0.0 < v <= 5.0 for v in speeds):
+        raise ValueError(f"leg speeds must be in (0, 5] m/s: {text!r}")
+    return speeds
 
 
 def _parse_current(text: str) -> Current:
@@ -123,7 +150,8 @@ def run_simulate(args) -> int:
         writer = csv.writer(f)
         writer.writerow(LOG_COLUMNS)
         writer.writerows(zip(*(log[c].tolist() for c in LOG_COLUMNS)))
-    print(f"wrote {len(log['t_s'])} fixes ({args.duration:g} s at {args.rate:g} Hz) to {args.out}", file=sys.stderr)
+    rate_hz = config.gnss.rate_hz
+    print(f"wrote {len(log['t_s'])} fixes ({args.duration:g} s at {rate_hz:g} Hz) to {args.out}", file=sys.stderr)
     return 0
 
 
