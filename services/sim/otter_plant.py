@@ -49,59 +49,88 @@ def stacked(structs: list[msgspec.Struct]) -> SimpleNamespace:
     return out
 
 
-_CROSS = ([1, 0, 0], [2, 2, 1])  # the Coriolis products v r, u r, u v
+_CROSS = (np.array([1, 0, 0]), np.array([2, 2, 1]))  # the Coriolis products v r, u r, u v
+_STAGE_C = np.array([0.0, 0.5, 0.5, 1.0])  # RK4's stage times, in steps
 
 
 class Plant:
-    """The dynamics of V Otters, one OtterPlantParams and one Current each, on states (8, V):
-    the equations above as coefficient arrays (3, V) per term, so a step costs the same number
-    of numpy operations for one vessel or a hundred."""
+    """The dynamics of V Otters, one OtterPlantParams and one Current each, on states (8, V).
+    The body-frame accelerations are linear in the terms (u, v, r, |u|u, |v|v, |r|r, v r, u r,
+    u v, T_port + T_stbd, T_port - T_stbd, X, Y, N): one coefficient matrix (3, 14) per vessel,
+    so a step costs the same few numpy operations for one vessel or a hundred (their overhead,
+    not the arithmetic, is the cost on arrays this small). Summed over the outer axis, not by
+    matmul or along the inner axis (pairwise, for one vessel): a vessel's arithmetic is then the
+    same in any batch, and equal thrusts give exactly no yaw (the open-loop hull is directionally
+    unstable: a rounding error would grow)."""
 
     def __init__(self, params: list[OtterPlantParams], currents: list[Current]) -> None:
         p = stacked(params)
         h = p.hull
-        m = np.array([h.m11_kg, p.m22_kg, h.m33_kgm2])
-        self.hull = h
-        self._linear = -np.array([h.d_u_nspm, p.d_v_nspm, h.d_r_nms]) / m
-        self._quadratic = -np.array([p.d_uu_ns2pm2, p.d_vv_ns2pm2, h.d_rr_nms2]) / m
-        self._coriolis = np.array([p.m22_kg, -h.m11_kg, h.m11_kg - p.m22_kg]) / m
-        self._thrust_sum, self._thrust_diff = 1.0 / h.m11_kg, h.lever_m / h.m33_kgm2
-        self._force = 1.0 / m
+        self.hull = h  # stacked: the autopilot's too, as on the real vessel (it knows the hull)
+        zero = np.zeros_like(h.m11_kg)
+        surge = (-h.d_u_nspm, zero, zero, -p.d_uu_ns2pm2, zero, zero, p.m22_kg, zero, zero, 1.0, zero, 1.0, zero, zero)
+        sway = (zero, -p.d_v_nspm, zero, zero, -p.d_vv_ns2pm2, zero, zero, -h.m11_kg, zero, zero, zero, zero, 1.0, zero)
+        yaw = (zero, zero, -h.d_r_nms, zero, zero, -h.d_rr_nms2, zero, zero, h.m11_kg - p.m22_kg)
+        yaw += (zero, h.lever_m, zero, zero, 1.0)
+        rows = [
+            np.array([c + zero for c in row]) / m
+            for row, m in zip((surge, sway, yaw), (h.m11_kg, p.m22_kg, h.m33_kgm2))
+        ]
+        self._terms = np.ascontiguousarray(np.array(rows).transpose(1, 0, 2))  # (14, 3, V)
+        # thrust_n's law, k = k_fwd for n >= 0 and k_rev below, as k_mid n|n| + k_half n^2 (the
+        # same: sign(n) n|n| = n^2), without np.where's cost on small arrays
+        self._k_mid, self._k_half = 0.5 * (h.k_fwd + h.k_rev), 0.5 * (h.k_fwd - h.k_rev)
         self._shaft_rate = 1.0 / h.shaft_tau_s
-        self._current = [np.array(c) for c in zip(*(c.north_east_mps for c in currents))]
+        north, east = (np.array(c) for c in zip(*(c.north_east_mps for c in currents)))
+        self._current = north + 1j * east
+
+    def _dynamics(self, x, n_cmd, k_mid, k_half, force_n):
+        """d/dt of x = (u, v, r, n_port, n_stbd) (5, V): they do not depend on the pose."""
+        shafts = x[3:5]
+        squared = x * np.abs(x)  # |u| u, |v| v, |r| r, n_p |n_p|, n_s |n_s|
+        t_p, t_s = k_mid * squared[3:5] + k_half * (shafts * shafts)
+        terms = (x[0:3], squared[0:3], x[_CROSS[0]] * x[_CROSS[1]], [t_p + t_s, t_p - t_s])
+        terms = np.concatenate(terms + (() if force_n is None else (force_n,)))
+        d_nu = (self._terms[: len(terms)] * terms[:, None]).sum(axis=0)  # term by term, as in any batch
+        return np.concatenate((d_nu, (n_cmd - shafts) * self._shaft_rate))
+
+    def _thrust_gains(self, losses):
+        """(k_mid, k_half) of each propeller, (2, V), after its losses."""
+        gains = 1.0 - losses
+        return gains * self._k_mid, gains * self._k_half
 
     def derivatives(self, s, n_cmd, losses, force_n=None):
         """ds/dt for states s, shaft commands (2, V) rad/s, losses (2, V) and the sea's forces
         (X N, Y N, N N m) (3, V) in the body frame (None: none)."""
-        nu, shafts = s[3:6], s[6:8]
-        squared = s[3:8] * np.abs(s[3:8])  # |u| u, |v| v, |r| r, n_p |n_p|, n_s |n_s|
-        # thrust_n's law (services/twin/thrust.py) on the n|n| above
-        t_p, t_s = (1.0 - losses) * np.where(shafts >= 0.0, self.hull.k_fwd, self.hull.k_rev) * squared[3:5]
-        d_nu = self._linear * nu + self._quadratic * squared[0:3] + self._coriolis * (nu[_CROSS[0]] * nu[_CROSS[1]])
-        d_nu[0] += self._thrust_sum * (t_p + t_s)
-        d_nu[2] += self._thrust_diff * (t_p - t_s)
-        if force_n is not None:
-            d_nu += self._force * force_n
-        out = np.empty_like(s)
-        out[0:2] = self.ground_velocity(s)
-        out[2] = s[5]
-        out[3:6] = d_nu
-        out[6:8] = (n_cmd - shafts) * self._shaft_rate
-        return out
+        velocity = self.ground_velocity(s)
+        pose = np.array((velocity.real, velocity.imag, s[5]))
+        return np.concatenate((pose, self._dynamics(s[3:8], n_cmd, *self._thrust_gains(losses), force_n)))
 
     def step(self, s, n_cmd, losses, dt_s: float, force_n=None):
-        """One RK4 step with the commands, losses and sea forces held over dt."""
-        k1 = self.derivatives(s, n_cmd, losses, force_n)
-        k2 = self.derivatives(s + 0.5 * dt_s * k1, n_cmd, losses, force_n)
-        k3 = self.derivatives(s + 0.5 * dt_s * k2, n_cmd, losses, force_n)
-        k4 = self.derivatives(s + dt_s * k3, n_cmd, losses, force_n)
-        return s + dt_s / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
+        """One RK4 step of the whole state with the commands, losses and sea forces held over dt.
+        The pose (N, E, psi) feeds nothing back, so its four stages are evaluated together once
+        the dynamics' are known: the same RK4, a quarter of the trigonometry."""
+        gains = self._thrust_gains(losses)
+        x = s[3:8]
+        k1 = self._dynamics(x, n_cmd, *gains, force_n)
+        x2 = x + 0.5 * dt_s * k1
+        k2 = self._dynamics(x2, n_cmd, *gains, force_n)
+        x3 = x + 0.5 * dt_s * k2
+        k3 = self._dynamics(x3, n_cmd, *gains, force_n)
+        x4 = x + dt_s * k3
+        k4 = self._dynamics(x4, n_cmd, *gains, force_n)
+        stages = np.array((x, x2, x3, x4))  # (4, 5, V)
+        # each stage's heading: psi + c_i dt r of the stage before (psi' = r)
+        psi = s[2] + _STAGE_C[:, None] * dt_s * np.concatenate((stages[:1, 2], stages[:3, 2]))
+        velocity = (stages[:, 0] + 1j * stages[:, 1]) * np.exp(1j * psi) + self._current
+        pose_rates = np.array((velocity.real, velocity.imag, stages[:, 2]))  # (3, 4, V)
+        pose = s[0:3] + dt_s / 6.0 * (pose_rates[:, 0] + 2.0 * (pose_rates[:, 1] + pose_rates[:, 2]) + pose_rates[:, 3])
+        return np.concatenate((pose, x + dt_s / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)))
 
-    def ground_velocity(self, s):
-        """(north, east) velocity over ground (2, V), m/s: R(psi) nu_r + v_c."""
-        c, si = np.cos(s[2]), np.sin(s[2])
-        u, v = s[3], s[4]
-        return np.array((c * u - si * v + self._current[0], si * u + c * v + self._current[1]))
+    def ground_velocity(self, s, vessels=slice(None)):
+        """north + i east velocity over ground, m/s, of the states s of these vessels: R(psi) nu_r +
+        v_c, R(psi) as the complex product (u + i v) e^(i psi)."""
+        return (s[3] + 1j * s[4]) * np.exp(1j * s[2]) + self._current[vessels]
 
 
 def _one(s, n_cmd, losses, force_n):
