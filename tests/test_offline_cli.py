@@ -11,6 +11,11 @@ from pathlib import Path
 import pytest
 
 from services.analysis.analyze import TRACE_COLUMNS
+from services.cli import build_parser
+from services.offline import sim_config
+from services.sim.receiver import RECEIVERS
+from services.sim.scenarios import lawnmower_path
+from services.sim.sea import SEA_STATES
 from services.sim.simulator import LOG_COLUMNS
 from services.twin.otter_params import OtterParams, params_from_toml
 
@@ -128,3 +133,25 @@ def test_learning_needs_commands():
 def test_a_bad_fault_spec_is_refused(tmp_path):
     done = propwatch("simulate", "--fault", "port:lots@60", "--out", tmp_path / "x.csv")
     assert done.returncode == 2 and "fault" in done.stderr
+
+
+def test_simulate_flags_for_the_sea_the_receiver_and_the_legs():
+    """--sea, --receiver and --leg-speeds reach the SimConfig; a receiver flag given overrides
+    its field of the preset, one not given leaves the preset's."""
+    args = build_parser().parse_args(
+        "simulate --scenario lawnmower --sea rough --receiver typical --rate 2 --leg-speeds 1.5,0.8"
+        " --fault both:ramp:0.25@60-1860 --out x.csv".split()
+    )
+    config = sim_config(args)
+    assert config.waypoints == lawnmower_path() and config.leg_speeds_mps == (1.5, 0.8)
+    assert config.sea == SEA_STATES["rough"] and config.faults[0].side == "both"
+    assert config.gnss.rate_hz == 2.0 and config.gnss.latency_s == RECEIVERS["typical"].latency_s
+    assert config.gnss.position_sigma_m == RECEIVERS["typical"].position_sigma_m
+    default = sim_config(build_parser().parse_args(["simulate", "--out", "x.csv"]))
+    assert default.gnss == RECEIVERS["ideal"] and default.sea == SEA_STATES["calm"] and default.leg_speeds_mps == ()
+    assert (
+        sim_config(build_parser().parse_args("simulate --pos-sigma 2.5 --out x.csv".split())).gnss.position_sigma_m
+        == 2.5
+    )
+    with pytest.raises(SystemExit):
+        build_parser().parse_args("simulate --leg-speeds 1.5,-1 --out x.csv".split())
