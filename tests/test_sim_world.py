@@ -47,13 +47,20 @@ def sea_forces():
 
 def test_wave_forces_have_the_stated_deviations_and_period(sea_forces):
     state = SEA_STATES["moderate"]
-    wind = state.wind_mean_n * np.array([math.cos(math.radians(state.wind_towards_deg)), 0.0, 0.0])
     w0 = 2 * math.pi / state.wave_period_s
     tolerance = std_tolerance(1.0 / (2 * WAVE_DAMPING * w0), SEA_HOURS * 3600 * SEA_VESSELS)
-    # the gusts add to surge and sway: compare yaw alone, and surge with the gusts' variance in
-    gust_var = (state.gust_std_n * math.cos(math.radians(state.wind_towards_deg))) ** 2
-    surge = sea_forces[:, 0] - wind[0]
-    assert np.std(surge) ** 2 - gust_var == pytest.approx(state.wave_surge_std_n**2, rel=3 * tolerance)
+    # the gusts add their part along each axis to the waves' variance (heading north)
+    towards = math.radians(state.wind_towards_deg)
+    for axis, wave_std, gust_part in (
+        (0, state.wave_surge_std_n, math.cos(towards)),
+        (1, state.wave_sway_std_n, math.sin(towards)),
+    ):
+        gust_var = (state.gust_std_n * gust_part) ** 2
+        # the variance's tolerance: twice the deviation's, and the gusts' own (tau 20 s) on their share
+        rel = 2 * tolerance + gust_var / wave_std**2 * 2 * std_tolerance(
+            state.gust_tau_s, SEA_HOURS * 3600 * SEA_VESSELS
+        )
+        assert np.var(sea_forces[:, axis]) - gust_var == pytest.approx(wave_std**2, rel=rel)
     assert np.std(sea_forces[:, 2]) == pytest.approx(state.wave_yaw_std_nm, rel=tolerance)
     # the spectral peak, from 10-minute segments (resolution 1/600 Hz, 0.5 % of the period)
     segments = sea_forces[:, 2].T.reshape(SEA_VESSELS, -1, round(600 / SEA_DT_S))
