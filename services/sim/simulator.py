@@ -81,6 +81,7 @@ class _Track:
         self.at_fix = np.zeros((5, self.fixes.sum()))  # port and stbd commands and losses, heading
         self.before = np.zeros((4, self.fixes.sum()))  # north, east, v_north, v_east
         self.period, self._due_at = math.lcm(*self.every.tolist()), {}
+        self._ends_from = self.n_steps.min() - self.lag.max()
 
     def _due(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """(vessels with a fix at this step, vessels whose fix is latency steps ahead), looked
@@ -92,7 +93,7 @@ class _Track:
                 np.flatnonzero((phase + self.lag) % self.every == 0),
             )
         at_fix, before = self._due_at[phase]
-        if step + self.lag.max() >= self.n_steps.min():  # some vessels' runs end: no fix past them
+        if step >= self._ends_from:  # some vessels' runs end: no fix past them
             at_fix, before = at_fix[step < self.n_steps[at_fix]], before[step + self.lag[before] < self.n_steps[before]]
         return at_fix, before
 
