@@ -10,6 +10,7 @@ eta' = R(psi) nu_r + v_c. State s = (N, E, psi, u_r, v_r, r, n_port, n_stbd): an
 one vessel or (8, V) for a fleet, whose parameters are then ``stacked`` arrays (V,).
 """
 
+import functools
 import math
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -139,12 +140,19 @@ def _one(s, n_cmd, losses, force_n):
     return (*column, None if force_n is None else np.asarray(force_n, dtype=float)[:, None])
 
 
+@functools.lru_cache(maxsize=16)
+def _plant(p: OtterPlantParams, current: Current) -> Plant:
+    """One vessel's Plant (it holds only coefficients), kept for the next call: a loop of
+    rk4_step would otherwise spend most of its time building it."""
+    return Plant([p], [current])
+
+
 def derivatives(s, n_cmd, losses, p: OtterPlantParams, current: Current, force_n=None):
     """ds/dt of one vessel: state (8,), commands and losses (port, stbd), sea forces (3,) or None."""
-    return Plant([p], [current]).derivatives(*_one(s, n_cmd, losses, force_n))[:, 0]
+    return _plant(p, current).derivatives(*_one(s, n_cmd, losses, force_n))[:, 0]
 
 
 def rk4_step(s, n_cmd, losses, p: OtterPlantParams, current: Current, dt_s: float, force_n=None):
     """One vessel's RK4 step (see Plant.step)."""
     s, n_cmd, losses, force_n = _one(s, n_cmd, losses, force_n)
-    return Plant([p], [current]).step(s, n_cmd, losses, dt_s, force_n)[:, 0]
+    return _plant(p, current).step(s, n_cmd, losses, dt_s, force_n)[:, 0]
