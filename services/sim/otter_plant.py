@@ -1,18 +1,22 @@
 """3-DOF Otter plant (surge, sway, yaw) for the simulator, integrated with RK4.
 
-M nu_r' + C(nu_r) nu_r + D(nu_r) nu_r = tau, with nu_r = nu - nu_c the velocity through the
-water (a constant current nu_c in NED), M = diag(m11, m22, m33) and, for a diagonal M,
+M nu_r' + C(nu_r) nu_r + D(nu_r) nu_r = tau + tau_ext, with nu_r = nu - nu_c the velocity through
+the water (a constant current nu_c in NED), M = diag(m11, m22, m33) and, for a diagonal M,
     C(nu) nu = (-m22 v r,  m11 u r,  (m22 - m11) u v)
-    D(nu) nu = (d_u u,  d_v v + d_vv |v| v,  d_r r + d_rr |r| r)
+    D(nu) nu = (d_u u + d_uu |u| u,  d_v v + d_vv |v| v,  d_r r + d_rr |r| r)
 tau = (T_port + T_stbd, 0, l (T_port - T_stbd)), each thrust (1 - loss) k n|n| from a shaft
-speed that lags its command (first order). eta' = R(psi) nu_r + v_c.
-State s = (N, E, psi, u_r, v_r, r, n_port, n_stbd); scalar floats, one vessel.
+speed that lags its command (first order); tau_ext = (X, Y, N) the sea's (services/sim/sea.py).
+eta' = R(psi) nu_r + v_c. State s = (N, E, psi, u_r, v_r, r, n_port, n_stbd): an array (8,) for
+one vessel or (8, V) for a fleet, whose parameters are then ``stacked`` arrays (V,).
 """
 
+import functools
 import math
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import msgspec
+import numpy as np
 
 from services.twin.otter_params import OtterParams
 
@@ -22,6 +26,8 @@ class OtterPlantParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     m22_kg: float = 162.5  # sway mass incl. added mass (Y_vdot = -1.5 x 55 kg)
     d_v_nspm: float = 162.5  # linear sway damping (sway time constant 1 s)
     d_vv_ns2pm2: float = 133.0  # cross-flow drag, 0.5 rho Cd L T with Cd 1, T 0.13 m
+    # quadratic surge drag: 0 is the twin's linear hull; a real one has ~15-25 (the evaluation's)
+    d_uu_ns2pm2: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,50 +41,118 @@ class Current:
         return self.speed_mps * math.cos(angle), self.speed_mps * math.sin(angle)
 
 
-def _thrust(n: float, k_fwd: float, k_rev: float) -> float:
-    return (k_fwd if n >= 0.0 else k_rev) * n * abs(n)
+def stacked(structs: list[msgspec.Struct]) -> SimpleNamespace:
+    """V parameter Structs as one with an array (V,) per field (nested Structs likewise)."""
+    out = SimpleNamespace()
+    for name in structs[0].__struct_fields__:
+        values = [getattr(s, name) for s in structs]
+        setattr(out, name, stacked(values) if isinstance(values[0], msgspec.Struct) else np.array(values, float))
+    return out
 
 
-def derivatives(s, n_cmd, losses, p: OtterPlantParams, current: Current):
-    """ds/dt for state s, shaft commands (port, stbd) rad/s and losses (port, stbd)."""
-    _, _, _, u, v, r, n_p, n_s = s
-    h = p.hull
-    t_p = (1.0 - losses[0]) * _thrust(n_p, h.k_fwd, h.k_rev)
-    t_s = (1.0 - losses[1]) * _thrust(n_s, h.k_fwd, h.k_rev)
-    v_north, v_east = ground_velocity(s, current)
-    du = (t_p + t_s + p.m22_kg * v * r - h.d_u_nspm * u) / h.m11_kg
-    dv = (-h.m11_kg * u * r - p.d_v_nspm * v - p.d_vv_ns2pm2 * abs(v) * v) / p.m22_kg
-    dr = (
-        h.lever_m * (t_p - t_s) - (p.m22_kg - h.m11_kg) * u * v - h.d_r_nms * r - h.d_rr_nms2 * abs(r) * r
-    ) / h.m33_kgm2
-    return (
-        v_north,
-        v_east,
-        r,
-        du,
-        dv,
-        dr,
-        (n_cmd[0] - n_p) / h.shaft_tau_s,
-        (n_cmd[1] - n_s) / h.shaft_tau_s,
-    )
+_CROSS = (np.array([1, 0, 0]), np.array([2, 2, 1]))  # the Coriolis products v r, u r, u v
+_STAGE_C = np.array([0.0, 0.5, 0.5, 1.0])  # RK4's stage times, in steps
 
 
-def rk4_step(s, n_cmd, losses, p: OtterPlantParams, current: Current, dt_s: float):
-    """One RK4 step with the commands and losses held over dt."""
+class Plant:
+    """The dynamics of V Otters, one OtterPlantParams and one Current each, on states (8, V).
+    The body-frame accelerations are linear in the terms (u, v, r, |u|u, |v|v, |r|r, v r, u r,
+    u v, T_port + T_stbd, T_port - T_stbd, X, Y, N): one coefficient matrix (3, 14) per vessel,
+    so a step costs the same few numpy operations for one vessel or a hundred (their overhead,
+    not the arithmetic, is the cost on arrays this small). Summed over the outer axis, not by
+    matmul or along the inner axis (pairwise, for one vessel): a vessel's arithmetic is then the
+    same in any batch, and equal thrusts give exactly no yaw (the open-loop hull is directionally
+    unstable: a rounding error would grow)."""
 
-    def shifted(k, scale):
-        return tuple(a + scale * b for a, b in zip(s, k))
+    def __init__(self, params: list[OtterPlantParams], currents: list[Current]) -> None:
+        p = stacked(params)
+        h = p.hull
+        self.hull = h  # stacked: the autopilot's too, as on the real vessel (it knows the hull)
+        zero = np.zeros_like(h.m11_kg)
+        surge = (-h.d_u_nspm, zero, zero, -p.d_uu_ns2pm2, zero, zero, p.m22_kg, zero, zero, 1.0, zero, 1.0, zero, zero)
+        sway = (zero, -p.d_v_nspm, zero, zero, -p.d_vv_ns2pm2, zero, zero, -h.m11_kg, zero, zero, zero, zero, 1.0, zero)
+        yaw = (zero, zero, -h.d_r_nms, zero, zero, -h.d_rr_nms2, zero, zero, h.m11_kg - p.m22_kg)
+        yaw += (zero, h.lever_m, zero, zero, 1.0)
+        rows = [
+            np.array([c + zero for c in row]) / m
+            for row, m in zip((surge, sway, yaw), (h.m11_kg, p.m22_kg, h.m33_kgm2))
+        ]
+        self._terms = np.ascontiguousarray(np.array(rows).transpose(1, 0, 2))  # (14, 3, V)
+        # thrust_n's law, k = k_fwd for n >= 0 and k_rev below, as k_mid n|n| + k_half n^2 (the
+        # same: sign(n) n|n| = n^2), without np.where's cost on small arrays
+        self._k_mid, self._k_half = 0.5 * (h.k_fwd + h.k_rev), 0.5 * (h.k_fwd - h.k_rev)
+        self._shaft_rate = 1.0 / h.shaft_tau_s
+        north, east = (np.array(c) for c in zip(*(c.north_east_mps for c in currents)))
+        self._current = north + 1j * east
 
-    k1 = derivatives(s, n_cmd, losses, p, current)
-    k2 = derivatives(shifted(k1, 0.5 * dt_s), n_cmd, losses, p, current)
-    k3 = derivatives(shifted(k2, 0.5 * dt_s), n_cmd, losses, p, current)
-    k4 = derivatives(shifted(k3, dt_s), n_cmd, losses, p, current)
-    return tuple(a + dt_s / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4))
+    def _dynamics(self, x, n_cmd, k_mid, k_half, force_n):
+        """d/dt of x = (u, v, r, n_port, n_stbd) (5, V): they do not depend on the pose."""
+        shafts = x[3:5]
+        squared = x * np.abs(x)  # |u| u, |v| v, |r| r, n_p |n_p|, n_s |n_s|
+        t_p, t_s = k_mid * squared[3:5] + k_half * (shafts * shafts)
+        terms = (x[0:3], squared[0:3], x[_CROSS[0]] * x[_CROSS[1]], [t_p + t_s, t_p - t_s])
+        terms = np.concatenate(terms + (() if force_n is None else (force_n,)))
+        d_nu = (self._terms[: len(terms)] * terms[:, None]).sum(axis=0)  # term by term, as in any batch
+        return np.concatenate((d_nu, (n_cmd - shafts) * self._shaft_rate))
+
+    def _thrust_gains(self, losses):
+        """(k_mid, k_half) of each propeller, (2, V), after its losses."""
+        gains = 1.0 - losses
+        return gains * self._k_mid, gains * self._k_half
+
+    def derivatives(self, s, n_cmd, losses, force_n=None):
+        """ds/dt for states s, shaft commands (2, V) rad/s, losses (2, V) and the sea's forces
+        (X N, Y N, N N m) (3, V) in the body frame (None: none)."""
+        velocity = self.ground_velocity(s)
+        pose = np.array((velocity.real, velocity.imag, s[5]))
+        return np.concatenate((pose, self._dynamics(s[3:8], n_cmd, *self._thrust_gains(losses), force_n)))
+
+    def step(self, s, n_cmd, losses, dt_s: float, force_n=None):
+        """One RK4 step of the whole state with the commands, losses and sea forces held over dt.
+        The pose (N, E, psi) feeds nothing back, so its four stages are evaluated together once
+        the dynamics' are known: the same RK4, a quarter of the trigonometry."""
+        gains = self._thrust_gains(losses)
+        x = s[3:8]
+        k1 = self._dynamics(x, n_cmd, *gains, force_n)
+        x2 = x + 0.5 * dt_s * k1
+        k2 = self._dynamics(x2, n_cmd, *gains, force_n)
+        x3 = x + 0.5 * dt_s * k2
+        k3 = self._dynamics(x3, n_cmd, *gains, force_n)
+        x4 = x + dt_s * k3
+        k4 = self._dynamics(x4, n_cmd, *gains, force_n)
+        stages = np.array((x, x2, x3, x4))  # (4, 5, V)
+        # each stage's heading: psi + c_i dt r of the stage before (psi' = r)
+        psi = s[2] + _STAGE_C[:, None] * dt_s * np.concatenate((stages[:1, 2], stages[:3, 2]))
+        velocity = (stages[:, 0] + 1j * stages[:, 1]) * np.exp(1j * psi) + self._current
+        pose_rates = np.array((velocity.real, velocity.imag, stages[:, 2]))  # (3, 4, V)
+        pose = s[0:3] + dt_s / 6.0 * (pose_rates[:, 0] + 2.0 * (pose_rates[:, 1] + pose_rates[:, 2]) + pose_rates[:, 3])
+        return np.concatenate((pose, x + dt_s / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)))
+
+    def ground_velocity(self, s, vessels=slice(None)):
+        """north + i east velocity over ground, m/s, of the states s of these vessels: R(psi) nu_r +
+        v_c, R(psi) as the complex product (u + i v) e^(i psi)."""
+        return (s[3] + 1j * s[4]) * np.exp(1j * s[2]) + self._current[vessels]
 
 
-def ground_velocity(s, current: Current) -> tuple[float, float]:
-    """(north, east) velocity over ground, m/s: R(psi) nu_r + v_c."""
-    psi, u, v = s[2], s[3], s[4]
-    c, si = math.cos(psi), math.sin(psi)
-    v_cn, v_ce = current.north_east_mps
-    return c * u - si * v + v_cn, si * u + c * v + v_ce
+def _one(s, n_cmd, losses, force_n):
+    """One vessel's arguments as a fleet of one's."""
+    column = [np.asarray(a, dtype=float)[:, None] for a in (s, n_cmd, losses)]
+    return (*column, None if force_n is None else np.asarray(force_n, dtype=float)[:, None])
+
+
+@functools.lru_cache(maxsize=16)
+def _plant(p: OtterPlantParams, current: Current) -> Plant:
+    """One vessel's Plant (it holds only coefficients), kept for the next call: a loop of
+    rk4_step would otherwise spend most of its time building it."""
+    return Plant([p], [current])
+
+
+def derivatives(s, n_cmd, losses, p: OtterPlantParams, current: Current, force_n=None):
+    """ds/dt of one vessel: state (8,), commands and losses (port, stbd), sea forces (3,) or None."""
+    return _plant(p, current).derivatives(*_one(s, n_cmd, losses, force_n))[:, 0]
+
+
+def rk4_step(s, n_cmd, losses, p: OtterPlantParams, current: Current, dt_s: float, force_n=None):
+    """One vessel's RK4 step (see Plant.step)."""
+    s, n_cmd, losses, force_n = _one(s, n_cmd, losses, force_n)
+    return _plant(p, current).step(s, n_cmd, losses, dt_s, force_n)[:, 0]
