@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from services import commands, demo, offline
+from services import commands, demo, evaluate_cli, offline
 from services.sim.papersim import FAULT_TRUE, run_paper_sim, settle_times
 from services.twin.aekf import AekfConfig, program_source
 from services.twin.models import MODELS
@@ -95,6 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     offline.add_parsers(sub)
     commands.add_parsers(sub)
     demo.add_parser(sub)
+    evaluate_cli.add_parser(sub)
     return parser
 
 

@@ -72,8 +72,8 @@ class Commissioned:
     vessel: VesselSpec
     hull: OtterParams  # learned
     summary: str
-    speed_min_mps: float
-    speed_max_mps: float
+    speed_min_mps: float  # the commissioning run's SOG, 2nd percentile
+    speed_max_mps: float  # and 98th
 
 
 def plant_params(h: HullPerturbation) -> "OtterPlantParams":
@@ -157,7 +157,7 @@ def commission(campaign: Campaign, progress=None) -> list[Commissioned]:
             cal = calibrate(_fixes(log))
             sog = log["sog_mps"]
             out.append(
-                Commissioned(vessel, cal.params, cal.summary(), float(np.min(sog)), float(np.max(sog)))
+                Commissioned(vessel, cal.params, cal.summary(), *np.percentile(sog, [2.0, 98.0]).tolist())
             )
             if progress:
                 progress("commissioning", len(out), len(campaign.vessels))
