@@ -49,7 +49,9 @@ def run_evaluate(args, stdout=None, stderr=None) -> int:
     report = build_report(campaign, commissioned, records)
     report["wall_s"] = round(time.perf_counter() - wall, 3)
     report["cpu_s"] = round(time.process_time() - cpu, 3)
-    report["machine"] = f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}, numpy {np.__version__}"
+    report["machine"] = (
+        f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}, numpy {np.__version__}"
+    )
     if args.out:
         with open(args.out, "w") as f:
             json.dump(report, f, indent=1)

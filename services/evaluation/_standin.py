@@ -26,9 +26,7 @@ SEA_STATES = {name: SeaState(name) for name in ("calm", "moderate", "rough")}
 RECEIVERS = {
     "ideal": GnssModel(position_sigma_m=0.0, sog_sigma_mps=0.0, cog_sigma_deg=0.0),
     "typical": GnssModel(rate_hz=5.0, random_walk_m_per_sqrt_s=0.05, dropout_probability=0.01, time_jitter_s=0.002),
-    "typical-1hz": GnssModel(
-        rate_hz=1.0, random_walk_m_per_sqrt_s=0.05, dropout_probability=0.01, time_jitter_s=0.002
-    ),
+    "typical-1hz": GnssModel(rate_hz=1.0, random_walk_m_per_sqrt_s=0.05, dropout_probability=0.01, time_jitter_s=0.002),
 }
 
 

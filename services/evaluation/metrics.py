@@ -96,7 +96,10 @@ def detection(fault: FaultSpec, transitions: list[Transition]) -> Detection:
     firing = delay("firing", level)
     extra = {}
     if fault.kind == "dead":
-        extra = {"warning_pending_delay_s": delay("pending", "warning"), "warning_firing_delay_s": delay("firing", "warning")}
+        extra = {
+            "warning_pending_delay_s": delay("pending", "warning"),
+            "warning_firing_delay_s": delay("firing", "warning"),
+        }
     return Detection(True, delay("pending", level), firing, firing is None, **extra)
 
 

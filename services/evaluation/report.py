@@ -101,7 +101,9 @@ def _group(outcomes: list[dict]) -> dict:
         "missed": missed if expected else None,
         "estimate_error": metrics.mean_std(o["final_error"][s]["mean"] for o in outcomes for s in _faulty_sides(o)),
         "estimate_std_in_run": metrics.mean_std(o["final_error"][s]["std"] for o in outcomes for s in _faulty_sides(o)),
-        "healthy_side_error": metrics.mean_std(o["final_error"][s]["mean"] for o in outcomes for s in _healthy_sides(o)),
+        "healthy_side_error": metrics.mean_std(
+            o["final_error"][s]["mean"] for o in outcomes for s in _healthy_sides(o)
+        ),
     }
     if any("faulty_side_alerted" in o for o in outcomes):
         out["faulty_side_alerted"] = sum(o.get("faulty_side_alerted", False) for o in outcomes)
@@ -152,7 +154,9 @@ def targets(outcomes: list[dict]) -> list[dict]:
             "alerts",
             count == 0 and covered,
             -count,
-            "" if covered else f"only {hours:.2f} of {HEALTHY_HOURS_REQUIRED:g} vessel-hours ({', '.join(manoeuvres)};"
+            ""
+            if covered
+            else f"only {hours:.2f} of {HEALTHY_HOURS_REQUIRED:g} vessel-hours ({', '.join(manoeuvres)};"
             f" {', '.join(speeds)}): run --size full",
             vessel_hours=round(hours, 4),
             per_vessel_hour=_r(count / hours if hours else None),
@@ -172,11 +176,13 @@ def targets(outcomes: list[dict]) -> list[dict]:
     per_group = {}
     worst = None
     for key, runs in sorted(groups.items()):
-        q = metrics.quantiles(
-            [o["firing_delay_s"] for o in runs if not o["missed"]], sum(o["missed"] for o in runs)
-        )
+        q = metrics.quantiles([o["firing_delay_s"] for o in runs if not o["missed"]], sum(o["missed"] for o in runs))
         median = math.inf if q["median"] is None else q["median"]
-        per_group["/".join(key)] = {"median_s": q["median"], "runs": len(runs), "missed": sum(o["missed"] for o in runs)}
+        per_group["/".join(key)] = {
+            "median_s": q["median"],
+            "runs": len(runs),
+            "missed": sum(o["missed"] for o in runs),
+        }
         worst = median if worst is None else max(worst, median)
     loud = sum(not o["other_side_silent"] for o in big)
     n_groups = len(groups)
@@ -303,9 +309,7 @@ def build_report(campaign: Campaign, commissioned: list[Commissioned], records: 
         "healthy_runs": _false_rates([o for o in outcomes if o["fault_kind"] == "healthy"]),
         "by_loss": {k: _group(by_loss[k]) for k in loss_keys},
         "cells": {k: {**_group(v), "faults": sorted({o["fault"] for o in v})} for k, v in sorted(by_cell.items())},
-        "hulls": [
-            {"vessel": c.vessel.name, "plant": _perturbation(c), "learned": _learned(c)} for c in commissioned
-        ],
+        "hulls": [{"vessel": c.vessel.name, "plant": _perturbation(c), "learned": _learned(c)} for c in commissioned],
         "runs": outcomes,
     }
 
@@ -327,8 +331,7 @@ def _perturbation(c: Commissioned) -> dict:
 def _learned(c: Commissioned) -> dict:
     p = c.hull
     return {
-        name: round(getattr(p, name), 4)
-        for name in ("d_u_nspm", "surge_bias_n", "m33_kgm2", "d_r_nms", "d_rr_nms2")
+        name: round(getattr(p, name), 4) for name in ("d_u_nspm", "surge_bias_n", "m33_kgm2", "d_r_nms", "d_rr_nms2")
     }
 
 

@@ -31,10 +31,10 @@ from services.twin.otter_params import OtterParams
 from services.twin.twin import STATUSES, TwinConfig, TwinGroup
 
 try:
+    from services.sim.otter_plant import OtterPlantParams
     from services.sim.scenarios import lawnmower_path, parse_fault
     from services.sim.sea import SEA_STATES
     from services.sim.simulator import RECEIVERS, SimConfig, simulate_fleet
-    from services.sim.otter_plant import OtterPlantParams
 except ImportError:  # TEMPORARY: until branch h-sim lands
     from services.evaluation._standin import (  # noqa: F401
         RECEIVERS,
@@ -122,7 +122,9 @@ def run_config(run: RunSpec, vessel: VesselSpec) -> "SimConfig":
         current = Current(CROSS_CURRENT_MPS, (BASE_COURSE_DEG + 90.0) % 360.0)
     elif cell.manoeuvre == "survey":
         speeds = tuple(round(speed * f, 3) for f in SURVEY_SPEED_FACTORS)
-        waypoints = lawnmower_path(BASE_COURSE_DEG, SURVEY_LEG_M, 40.0, legs_needed(run.duration_s, max(speeds), SURVEY_LEG_M))
+        waypoints = lawnmower_path(
+            BASE_COURSE_DEG, SURVEY_LEG_M, 40.0, legs_needed(run.duration_s, max(speeds), SURVEY_LEG_M)
+        )
         extra["leg_speeds_mps"] = speeds
     else:
         raise ValueError(f"unknown manoeuvre {cell.manoeuvre!r}")
@@ -156,9 +158,7 @@ def commission(campaign: Campaign, progress=None) -> list[Commissioned]:
         for vessel, log in zip(vessels, logs):
             cal = calibrate(_fixes(log))
             sog = log["sog_mps"]
-            out.append(
-                Commissioned(vessel, cal.params, cal.summary(), *np.percentile(sog, [2.0, 98.0]).tolist())
-            )
+            out.append(Commissioned(vessel, cal.params, cal.summary(), *np.percentile(sog, [2.0, 98.0]).tolist()))
             if progress:
                 progress("commissioning", len(out), len(campaign.vessels))
     return out
