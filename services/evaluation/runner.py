@@ -32,9 +32,10 @@ from services.twin.twin import STATUSES, TwinConfig, TwinGroup
 
 try:
     from services.sim.otter_plant import OtterPlantParams
+    from services.sim.receiver import RECEIVERS
     from services.sim.scenarios import lawnmower_path, parse_fault
     from services.sim.sea import SEA_STATES
-    from services.sim.simulator import RECEIVERS, SimConfig, simulate_fleet
+    from services.sim.simulator import SimConfig, simulate_fleet
 except ImportError:  # TEMPORARY: until branch h-sim lands
     from services.evaluation._standin import (  # noqa: F401
         RECEIVERS,
