@@ -50,7 +50,7 @@ except ImportError:  # TEMPORARY: until branch h-sim lands
 STEP_S = 0.2  # the merge step: the fastest receiver's period
 SURVEY_LEG_M = 200.0
 SURVEY_SPEED_FACTORS = (1.0, 0.8, 1.1)  # leg speed set-points, times the cell's speed
-COMMISSIONING_LEG_M = 150.0
+COMMISSIONING_LEG_M = 150.0  # for 600 s of commissioning; shorter runs, shorter legs
 BATCH = 128  # vessels simulated and fed together
 
 
@@ -98,9 +98,10 @@ def plant_params(h: HullPerturbation) -> "OtterPlantParams":
 
 
 def commissioning_config(vessel: VesselSpec, speeds: tuple[float, ...]) -> "SimConfig":
-    legs = legs_needed(vessel.commissioning_s, max(speeds), COMMISSIONING_LEG_M)
+    leg_m = COMMISSIONING_LEG_M * vessel.commissioning_s / 600.0  # every leg speed within the run
+    legs = legs_needed(vessel.commissioning_s, max(speeds), leg_m)
     return SimConfig(
-        waypoints=lawnmower_path(BASE_COURSE_DEG, COMMISSIONING_LEG_M, 40.0, legs),
+        waypoints=lawnmower_path(BASE_COURSE_DEG, leg_m, 40.0, legs),
         duration_s=vessel.commissioning_s,
         speed_mps=speeds[0],
         leg_speeds_mps=tuple(speeds),
