@@ -141,8 +141,9 @@ class Durations:
 
 
 DURATIONS = {
-    "small": Durations(onset_s=60.0, step_s=210.0, healthy_s=240.0, foul_ramp_s=180.0, foul_after_s=90.0,
-                       commissioning_s=300.0),
+    # small: every run 240 s, so that simulate_fleet steps them all in one batch
+    "small": Durations(onset_s=60.0, step_s=240.0, healthy_s=240.0, foul_ramp_s=120.0, foul_after_s=60.0,
+                       commissioning_s=240.0),
     "full": Durations(onset_s=60.0, step_s=300.0, healthy_s=2400.0, foul_ramp_s=1200.0, foul_after_s=120.0,
                       commissioning_s=600.0),
 }  # fmt: skip
