@@ -10,8 +10,6 @@ import numpy as np
 
 from services.evaluation.campaign import DURATIONS, build_campaign
 from services.evaluation.plot import NEEDS, have_matplotlib, plot_report
-from services.evaluation.report import build_report, format_table
-from services.evaluation.runner import run_campaign
 
 
 def add_parser(sub) -> None:
@@ -34,6 +32,11 @@ def run_evaluate(args, stdout=None, stderr=None) -> int:
     stdout, stderr = stdout or sys.stdout, stderr or sys.stderr
     if args.plot and not have_matplotlib():
         raise ValueError(NEEDS)
+    # the runner needs the simulator's fleet API: imported here, so that the rest of the CLI
+    # does not depend on it
+    from services.evaluation.report import build_report, format_table
+    from services.evaluation.runner import run_campaign
+
     campaign = build_campaign(args.size, args.seed)
     tty = not args.json and stderr.isatty()
 

@@ -23,29 +23,15 @@ from services.evaluation.campaign import (
     VesselSpec,
     legs_needed,
 )
-from services.sim.otter_plant import Current
-from services.sim.scenarios import s_turn_path, straight_path
+from services.sim.otter_plant import Current, OtterPlantParams
+from services.sim.receiver import RECEIVERS
+from services.sim.scenarios import lawnmower_path, parse_fault, s_turn_path, straight_path
+from services.sim.sea import SEA_STATES
+from services.sim.simulator import SimConfig, simulate_fleet
 from services.twin.calibration import calibrate
 from services.twin.estimate_message import fault_estimate
 from services.twin.otter_params import OtterParams
 from services.twin.twin import STATUSES, TwinConfig, TwinGroup
-
-try:
-    from services.sim.otter_plant import OtterPlantParams
-    from services.sim.receiver import RECEIVERS
-    from services.sim.scenarios import lawnmower_path, parse_fault
-    from services.sim.sea import SEA_STATES
-    from services.sim.simulator import SimConfig, simulate_fleet
-except ImportError:  # TEMPORARY: until branch h-sim lands
-    from services.evaluation._standin import (  # noqa: F401
-        RECEIVERS,
-        SEA_STATES,
-        OtterPlantParams,
-        SimConfig,
-        lawnmower_path,
-        parse_fault,
-        simulate_fleet,
-    )
 
 STEP_S = 0.2  # the merge step: the fastest receiver's period
 SURVEY_LEG_M = 200.0
