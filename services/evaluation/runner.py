@@ -38,6 +38,7 @@ SURVEY_LEG_M = 200.0
 SURVEY_SPEED_FACTORS = (1.0, 0.8, 1.1)  # leg speed set-points, times the cell's speed
 COMMISSIONING_LEG_M = 150.0  # for 600 s of commissioning; shorter runs, shorter legs
 BATCH = 128  # vessels simulated and fed together
+OTTER = TwinConfig(model="otter")  # the twin as the estimator runs it
 
 
 @dataclass
@@ -160,12 +161,14 @@ def _padded(logs: list[dict], name: str, fill: float) -> np.ndarray:
     return out
 
 
-def feed_fleet(runs: list[RunSpec], logs: list[dict], hulls: list[OtterParams], t0_s: list[float]) -> list[RunRecord]:
+def feed_fleet(
+    runs: list[RunSpec], logs: list[dict], hulls: list[OtterParams], t0_s: list[float], twin: TwinConfig = OTTER
+) -> list[RunRecord]:
     """All runs' fixes through one TwinGroup, merged by time: at each step of STEP_S, every
     vessel whose next fix falls in it (a vessel with two fixes in one step goes again in a
     second call), each fix with the command the log carries."""
     n = len(runs)
-    group = TwinGroup(TwinConfig(model="otter"), capacity=n)
+    group = TwinGroup(twin, capacity=n)
     slots = np.array([group.add(hull) for hull in hulls], dtype=np.intp)
     names = [f"v{run.vessel}-r{run.index}" for run in runs]
     trackers = [[AlertTracker(rule) for rule in default_rules()] for _ in runs]
@@ -237,7 +240,9 @@ def feed_fleet(runs: list[RunSpec], logs: list[dict], hulls: list[OtterParams], 
     return records
 
 
-def run_campaign(campaign: Campaign, progress=None) -> tuple[list[Commissioned], list[RunRecord]]:
+def run_campaign(
+    campaign: Campaign, progress=None, twin: TwinConfig = OTTER
+) -> tuple[list[Commissioned], list[RunRecord]]:
     commissioned = commission(campaign, progress)
     batches = defaultdict(list)  # simulate_fleet steps a batch together: one duration each
     for run in campaign.runs:
@@ -251,7 +256,7 @@ def run_campaign(campaign: Campaign, progress=None) -> tuple[list[Commissioned],
             configs = [run_config(run, campaign.vessels[run.vessel]) for run in chunk]
             logs = simulate_fleet(configs)
             t0 = [float(getattr(c, "t0_s", log["t_s"][0])) for c, log in zip(configs, logs)]
-            records += feed_fleet(chunk, logs, [commissioned[r.vessel].hull for r in chunk], t0)
+            records += feed_fleet(chunk, logs, [commissioned[r.vessel].hull for r in chunk], t0, twin)
             done_s += duration * len(chunk)
             if progress:
                 progress("runs", done_s / 3600.0, total_s / 3600.0)
