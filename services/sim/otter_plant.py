@@ -51,7 +51,7 @@ def stacked(structs: list[msgspec.Struct]) -> SimpleNamespace:
 
 
 _CROSS = (np.array([1, 0, 0]), np.array([2, 2, 1]))  # the Coriolis products v r, u r, u v
-_STAGE_C = np.array([0.0, 0.5, 0.5, 1.0])  # RK4's stage times, in steps
+_RK4_WEIGHTS = np.array([1.0, 2.0, 2.0, 1.0])[:, None, None] / 6.0
 
 
 class Plant:
@@ -82,18 +82,17 @@ class Plant:
         # same: sign(n) n|n| = n^2), without np.where's cost on small arrays
         self._k_mid, self._k_half = 0.5 * (h.k_fwd + h.k_rev), 0.5 * (h.k_fwd - h.k_rev)
         self._shaft_rate = 1.0 / h.shaft_tau_s
-        north, east = (np.array(c) for c in zip(*(c.north_east_mps for c in currents)))
-        self._current = north + 1j * east
+        self._current_n, self._current_e = (np.array(c) for c in zip(*(c.north_east_mps for c in currents)))
 
     def _dynamics(self, x, n_cmd, k_mid, k_half, force_n):
-        """d/dt of x = (u, v, r, n_port, n_stbd) (5, V): they do not depend on the pose."""
-        shafts = x[3:5]
-        squared = x * np.abs(x)  # |u| u, |v| v, |r| r, n_p |n_p|, n_s |n_s|
+        """d/dt of x = (psi, u, v, r, n_port, n_stbd) (6, V): nothing here depends on the position."""
+        nu, shafts = x[1:4], x[4:6]
+        squared = x[1:6] * np.abs(x[1:6])  # |u| u, |v| v, |r| r, n_p |n_p|, n_s |n_s|
         t_p, t_s = k_mid * squared[3:5] + k_half * (shafts * shafts)
-        terms = (x[0:3], squared[0:3], x[_CROSS[0]] * x[_CROSS[1]], [t_p + t_s, t_p - t_s])
+        terms = (nu, squared[0:3], nu[_CROSS[0]] * nu[_CROSS[1]], [t_p + t_s, t_p - t_s])
         terms = np.concatenate(terms + (() if force_n is None else (force_n,)))
         d_nu = (self._terms[: len(terms)] * terms[:, None]).sum(axis=0)  # term by term, as in any batch
-        return np.concatenate((d_nu, (n_cmd - shafts) * self._shaft_rate))
+        return np.concatenate((x[3:4], d_nu, (n_cmd - shafts) * self._shaft_rate))
 
     def _thrust_gains(self, losses):
         """(k_mid, k_half) of each propeller, (2, V), after its losses."""
@@ -103,16 +102,16 @@ class Plant:
     def derivatives(self, s, n_cmd, losses, force_n=None):
         """ds/dt for states s, shaft commands (2, V) rad/s, losses (2, V) and the sea's forces
         (X N, Y N, N N m) (3, V) in the body frame (None: none)."""
-        velocity = self.ground_velocity(s)
-        pose = np.array((velocity.real, velocity.imag, s[5]))
-        return np.concatenate((pose, self._dynamics(s[3:8], n_cmd, *self._thrust_gains(losses), force_n)))
+        return np.concatenate(
+            (self.ground_velocity(s), self._dynamics(s[2:8], n_cmd, *self._thrust_gains(losses), force_n))
+        )
 
     def step(self, s, n_cmd, losses, dt_s: float, force_n=None):
         """One RK4 step of the whole state with the commands, losses and sea forces held over dt.
-        The pose (N, E, psi) feeds nothing back, so its four stages are evaluated together once
-        the dynamics' are known: the same RK4, a quarter of the trigonometry."""
+        The position (N, E) feeds nothing back, so its four stages are evaluated together once
+        the others' are known: the same RK4, fewer numpy calls."""
         gains = self._thrust_gains(losses)
-        x = s[3:8]
+        x = s[2:8]
         k1 = self._dynamics(x, n_cmd, *gains, force_n)
         x2 = x + 0.5 * dt_s * k1
         k2 = self._dynamics(x2, n_cmd, *gains, force_n)
@@ -120,18 +119,20 @@ class Plant:
         k3 = self._dynamics(x3, n_cmd, *gains, force_n)
         x4 = x + dt_s * k3
         k4 = self._dynamics(x4, n_cmd, *gains, force_n)
-        stages = np.array((x, x2, x3, x4))  # (4, 5, V)
-        # each stage's heading: psi + c_i dt r of the stage before (psi' = r)
-        psi = s[2] + _STAGE_C[:, None] * dt_s * np.concatenate((stages[:1, 2], stages[:3, 2]))
-        velocity = (stages[:, 0] + 1j * stages[:, 1]) * np.exp(1j * psi) + self._current
-        pose_rates = np.array((velocity.real, velocity.imag, stages[:, 2]))  # (3, 4, V)
-        pose = s[0:3] + dt_s / 6.0 * (pose_rates[:, 0] + 2.0 * (pose_rates[:, 1] + pose_rates[:, 2]) + pose_rates[:, 3])
-        return np.concatenate((pose, x + dt_s / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)))
+        stages = np.array((x, x2, x3, x4))  # (4, 6, V)
+        c, si = np.cos(stages[:, 0]), np.sin(stages[:, 0])
+        u, v = stages[:, 1], stages[:, 2]
+        north, east = c * u - si * v + self._current_n, si * u + c * v + self._current_e
+        rates = np.concatenate((np.stack((north, east), axis=1), np.array((k1, k2, k3, k4))), axis=1)  # (4, 8, V)
+        return s + (_RK4_WEIGHTS * dt_s * rates).sum(axis=0)  # over the outer axis: as in any batch
 
     def ground_velocity(self, s, vessels=slice(None)):
-        """north + i east velocity over ground, m/s, of the states s of these vessels: R(psi) nu_r +
-        v_c, R(psi) as the complex product (u + i v) e^(i psi)."""
-        return (s[3] + 1j * s[4]) * np.exp(1j * s[2]) + self._current[vessels]
+        """(north, east) velocity over ground (2, V), m/s, of the states s of these vessels:
+        R(psi) nu_r + v_c."""
+        c, si = np.cos(s[2]), np.sin(s[2])
+        return np.array(
+            (c * s[3] - si * s[4] + self._current_n[vessels], si * s[3] + c * s[4] + self._current_e[vessels])
+        )
 
 
 def _one(s, n_cmd, losses, force_n):

@@ -104,8 +104,7 @@ class _Track:
             self.at_fix[:, at] = np.concatenate((n_cmd[:, at_fix], losses[:, at_fix], state[2:3, at_fix]))
         if before.size:
             at = self.offset[before] + (step + self.lag[before]) // self.every[before]
-            velocity = plant.ground_velocity(state[:, before], before)
-            self.before[:, at] = np.concatenate((state[0:2, before], [velocity.real, velocity.imag]))
+            self.before[:, at] = np.concatenate((state[0:2, before], plant.ground_velocity(state[:, before], before)))
 
     def log(self, v: int, config: SimConfig, rng: np.random.Generator) -> dict[str, np.ndarray]:
         fixes = slice(self.offset[v], self.offset[v] + self.fixes[v])
