@@ -48,7 +48,8 @@ FLEET_CASES = {  # model, its inputs (mean, std), a tuning
     "kinematic-no-guard": (MODEL, (0.0, (0.5, 0.2)), AekfConfig(guard=False)),
     "kinematic-twin-tuning": (MODEL, (0.0, (0.5, 0.2)), TUNING["kinematic"]),
     "otter-paper-tuning": (OtterModel(), (40.0, 20.0), AekfConfig()),
-    "otter-twin-tuning": (OtterModel(), (40.0, 20.0), TUNING["otter"]),
+    "otter-twin-tuning": (OtterModel(), (40.0, 20.0), TUNING["otter"]),  # lambda per 0.2 s: dt in 0.05-0.5 s
+    "otter-per-step": (OtterModel(), (40.0, 20.0), replace(TUNING["otter"], lam_dt_s=None)),
 }
 
 

@@ -37,6 +37,7 @@ no measurement); a step that would put a NaN or inf into the state (or
 an innovation covariance that is not positive definite) resets that vessel instead of raising.
 """
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -77,7 +78,11 @@ class AekfConfig:
     q0: float | tuple[float, ...] = 0.01
     r0: float | tuple[float, ...] = 0.04
     s0: float | tuple[float, ...] = 0.1
-    lam: float = 0.995  # forgetting factor lambda in (0, 1)
+    lam: float = 0.995  # forgetting factor lambda in (0, 1), per step
+    # None: lambda per step, whatever the step (the paper). A duration: lambda is per that much
+    # time, a step of dt forgets lambda^(dt / lam_dt_s): the memory is the same in seconds at
+    # 1 Hz as at 5 Hz (per step, a 1 Hz receiver would remember five times longer).
+    lam_dt_s: float | None = None
     adapt: float = 0.999  # online noise adaptation a; 1 turns it off
     guard: bool = True  # the excitation guard
     # An eigen-direction of the information this step carries about theta, Om' Sig^-1 Om, is
@@ -91,6 +96,8 @@ class AekfConfig:
             raise ValueError(f"ordering must be 'predictive' or 'paper', got {self.ordering!r}")
         if not 0.0 < self.lam < 1.0:
             raise ValueError(f"lam must be in (0, 1), got {self.lam}")
+        if self.lam_dt_s is not None and not self.lam_dt_s > 0.0:
+            raise ValueError(f"lam_dt_s must be > 0 or None, got {self.lam_dt_s}")
         if not 0.0 < self.adapt <= 1.0:
             raise ValueError(f"adapt must be in (0, 1], got {self.adapt}")
         if not self.excitation_min >= 0.0:
@@ -144,7 +151,8 @@ def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, r_extra: list
     # S^-1 they would hold if kept up.
     Zt = transpose(Z)
     info = symmetric(p, lambda i, j: sum(a * b for a, b in zip(Zt[i], Zt[j])))
-    seen, level = _information_guard(info, cfg, xp)
+    lam = step_lambda(cfg, dt, xp)
+    seen, level = _information_guard(info, lam, cfg, xp)
     excited = [lv >= cfg.excitation_min if cfg.guard else True for lv in level]
     frozen = xp.lnot(seen["any"]) if cfg.guard else 0.0
     projector = seen["projector"] if cfg.guard else [[1.0 if i == j else 0.0 for j in range(p)] for i in range(p)]
@@ -154,7 +162,7 @@ def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, r_extra: list
     # Lam, G and S; an unexcited direction is not forgotten (it would wind up as lambda^-k).
     # Frozen (nothing excited): G = 0, J held. Masks enter as 0/1 factors, exact for finite
     # values (np.where branches per vessel).
-    shrink = cfg.lam**0.5 - 1.0
+    shrink = xp.sqrt(lam) - 1.0 if cfg.lam_dt_s else cfg.lam**0.5 - 1.0
     D = [[(1.0 if i == j else 0.0) + shrink * projector[i][j] for j in range(p)] for i in range(p)]
     DJ = matmul(D, J)
     J_new = symmetric(p, lambda i, j: sum(a * b for a, b in zip(DJ[i], D[j])) + info[i][j])
@@ -184,7 +192,7 @@ def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, r_extra: list
         a = cfg.adapt
         Q = symmetric(n, lambda i, j: a * Q[i][j] + (1.0 - a) * K_ytil[i] * K_ytil[j])
         R = symmetric(m, lambda i, j: a * R[i][j] + (1.0 - a) * (ytil[i] * ytil[j] + Pm[i][j]))
-    excitation = [cfg.lam * e + (1.0 - cfg.lam) * lv for e, lv in zip(state["excitation"], level)]
+    excitation = [lam * e + (1.0 - lam) * lv for e, lv in zip(state["excitation"], level)]
     finite = xp.isfinite(sum(x_new) + sum(theta_new))
     new = {
         "x": x_new,
@@ -199,7 +207,14 @@ def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, r_extra: list
     return {"state": new, "innovation": ytil, "excited": excited, "frozen": frozen, "finite": finite}
 
 
-def _information_guard(info: list, cfg: AekfConfig, xp) -> tuple[dict, list]:
+def step_lambda(cfg: AekfConfig, dt, xp):
+    """This step's forgetting factor: lambda, or lambda^(dt / lam_dt_s)."""
+    if cfg.lam_dt_s is None:
+        return cfg.lam
+    return xp.exp(dt * (math.log(cfg.lam) / cfg.lam_dt_s))
+
+
+def _information_guard(info: list, lam, cfg: AekfConfig, xp) -> tuple[dict, list]:
     """What a step's theta information (2 x 2, [[a, b], [b, c]]) pins down: ``any`` (its larger
     eigenvalue reaches the excitation level), the ``projector`` on its excited eigen-directions
     (I when both are, v v' with v the larger's unit eigenvector when only it is, else 0), and
@@ -208,7 +223,7 @@ def _information_guard(info: list, cfg: AekfConfig, xp) -> tuple[dict, list]:
     if len(info) != 2:
         raise ValueError("the excitation guard is written for two theta directions")
     (a, b), (_, c) = info
-    floor = cfg.excitation_min * (1.0 - cfg.lam)
+    floor = cfg.excitation_min * (1.0 - lam)
     half_gap = 0.5 * (a - c)
     disc = xp.sqrt(half_gap * half_gap + b * b)
     l_max, l_min = 0.5 * (a + c) + disc, 0.5 * (a + c) - disc
@@ -224,7 +239,7 @@ def _information_guard(info: list, cfg: AekfConfig, xp) -> tuple[dict, list]:
     projector = [[both * (1.0 if i == j else 0.0) + one * w[i] * w[j] * inv for j in range(2)] for i in range(2)]
     det = a * c - b * b  # Schur complement a - b^2 / c; with c = 0 (then b = 0 too) it is a
     marginal = [
-        xp.where(other > 0.0, det / xp.where(other > 0.0, other, 1.0), own) / (1.0 - cfg.lam)
+        xp.where(other > 0.0, det / xp.where(other > 0.0, other, 1.0), own) / (1.0 - lam)
         for own, other in ((a, c), (c, a))
     ]
     return {"any": l_max >= floor, "projector": projector}, marginal
@@ -493,7 +508,8 @@ def program_source(model: Model, config: AekfConfig) -> str:
         "straight-line program (services.twin.straightline): one scalar operation a line, the",
         "structural zeros and ones of F, B and C folded away. AekfBank runs it over every vessel",
         "that steps (each name then a (V,) array) or on one vessel's floats.",
-        f"Tuning: ordering={config.ordering}, lambda={config.lam}, adapt={config.adapt}"
+        f"Tuning: ordering={config.ordering}, lambda={config.lam}"
+        f"{f' per {config.lam_dt_s} s' if config.lam_dt_s else ' per step'}, adapt={config.adapt}"
         f"{' (off)' if config.adapt == 1.0 else ''}, guard={'on' if config.guard else 'off'},"
         f" excitation_min={config.excitation_min}.",
         f"States i (x; rows and columns of P, Q; rows of Ups): {states}.",

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.twin.aekf import AekfConfig, _diag
+from services.twin.aekf import AekfConfig, _diag, step_lambda
 from services.twin.angles import wrap_pi
 from services.twin.models import Model, measurement_matrix
 
@@ -52,7 +52,8 @@ class AekfReference:
     def step(self, y, u, dt: float, r_extra=0.0) -> ReferenceStep:
         """One step with the measurement y (m,), the input u (p,), dt since the last step, and
         the variance this fix adds to each measurement row (``r_extra``, (m,) or a number)."""
-        C, I, lam, a = self.C, np.eye(len(self.x)), self.config.lam, self.config.adapt  # noqa: E741 (the paper's I)
+        C, I, a = self.C, np.eye(len(self.x)), self.config.adapt  # noqa: E741 (the paper's I)
+        lam = step_lambda(self.config, dt, np)  # lambda, or per lam_dt_s of time (DESIGN 3.4)
         u = np.asarray(u, dtype=float)
         # f(xhat), B of x+ = f(x) + B u_eff with u_eff = (I - diag theta) u, and F, the Jacobian
         # of that whole transition at xhat (eq 14)

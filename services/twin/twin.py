@@ -47,12 +47,17 @@ HELD_COURSE_VAR_RAD2 = 1e4
 HULL_SPEED_MARGIN_MPS = 0.15
 
 # Tuning at GNSS rates (DESIGN 3.3b): R from receiver noise (1 m, 0.05 m/s, 1 deg), Q small,
-# lambda 0.985, no online adaptation (it lets R grow without bound). A direction counts as
-# excited when it would hold theta to a 1-sigma of about 0.25 (level 1 / (2 * 0.25^2)).
+# lambda 0.985 per 0.2 s (a memory of ~13 s at any rate), no online adaptation (it lets R grow
+# without bound). A direction counts as excited when it would hold theta to a 1-sigma of about
+# 0.25 (level 1 / (2 * 0.25^2)).
 _GNSS_R = (1.0, 1.0, 0.05**2, math.radians(1.0) ** 2)
 TUNING = {
-    "kinematic": AekfConfig(q0=(1e-2, 1e-2, 1e-4, 1e-4), r0=_GNSS_R, lam=0.985, adapt=1.0, excitation_min=8.0),
-    "otter": AekfConfig(q0=(1e-2, 1e-2, 1e-4, 1e-4, 1e-4), r0=_GNSS_R, lam=0.985, adapt=1.0, excitation_min=8.0),
+    "kinematic": AekfConfig(
+        q0=(1e-2, 1e-2, 1e-4, 1e-4), r0=_GNSS_R, lam=0.985, lam_dt_s=0.2, adapt=1.0, excitation_min=8.0
+    ),
+    "otter": AekfConfig(
+        q0=(1e-2, 1e-2, 1e-4, 1e-4, 1e-4), r0=_GNSS_R, lam=0.985, lam_dt_s=0.2, adapt=1.0, excitation_min=8.0
+    ),
 }
 
 
