@@ -292,3 +292,48 @@ def test_a_token_that_goes_while_our_own_link_is_down_blames_no_vessel(journal):
     core.ingest("fleet/v1/gnss", b"", "", 1000.0)
     assert core.ingest_alive("fleet/v1/alive", False, False, 1001.0) == [] and not core.vessels["v1"].stale
     assert states(core.ingest_alive("fleet/v1/alive", False, True, 1002.0)) == [("link_lost", None, "warning", "stale")]
+
+
+def commits_of(journal) -> list[str]:
+    """The COMMITs the journal's connection runs from now on."""
+    seen: list[str] = []
+    journal._db.set_trace_callback(lambda sql: seen.append(sql) if sql.strip().upper() == "COMMIT" else None)
+    return seen
+
+
+def test_a_step_journals_all_its_transitions_in_one_commit_and_the_outbox_has_them_only_after_it(tmp_path):
+    path = str(tmp_path / "alerts.sqlite")
+    core = AggregatorCore(Journal(path))
+    core.outbox.due(0.0, True)  # what a crash left: nothing
+    commits = commits_of(core.journal)
+    fleet = [f"v{i}" for i in range(50)]
+    made = []
+    with core.step():
+        for i in range(12):  # every vessel goes pending, then fires: 100 transitions in the step
+            for vessel in fleet:
+                made += core.on_fault(estimate(float(i), 0.3, 0.0, vessel=vessel), 1000.0 + i)
+        assert commits == [] and core.outbox.due(1.0, True) == []  # nothing journaled yet: nothing to put
+    assert len(made) == 100 and len(commits) == 1 and core.journal.commits == 1
+    due = core.outbox.due(2.0, True)
+    assert [(a.alert_id, a.state) for a in due] == [(a.alert_id, a.state) for a in made]  # in order
+    fresh = Journal(path)  # another connection sees them all, committed
+    assert [encode(a, JSON) for _, a in fresh.since()] == [encode(a, JSON) for a in made]
+    assert len(fresh.unpublished()) == 100 and len(fresh.active()) == 50
+    fresh.close()
+    core.journal.close()
+
+
+def test_a_step_that_ends_by_an_error_still_journals_what_the_core_took(journal):
+    core = AggregatorCore(journal)
+    with pytest.raises(RuntimeError), core.step():
+        feed(core, [(0.3, 0.0)] * 12)
+        raise RuntimeError("a bug in the loop")
+    assert [a.state for _, a in journal.since()] == ["pending", "firing"]
+    assert list(core.active) == ["v1/propeller_loss/port/warning"]
+
+
+def test_outside_a_step_each_transition_is_its_own_commit(journal):
+    core = AggregatorCore(journal)
+    commits = commits_of(journal)
+    feed(core, [(0.3, 0.0)] * 12)
+    assert len(commits) == 2 and journal.commits == 2

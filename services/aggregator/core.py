@@ -17,13 +17,17 @@
   come from fixes received before the link went, and nothing accepted is lost) and are judged,
   but what would fire is recorded as suspended (``stale``) and notifies (``firing``) only when
   the vessel is back. When fixes come back the link alerts clear and the suspended ones resume.
-Every transition is appended to the journal before it is returned for publishing, and goes out
-through the outbox (``outbox.due``); on start the journal's active alerts are restored, so a
-restart raises nothing twice. Samples come in raw (``ingest``): the key names the vessel,
+Every transition is appended to the journal before it is published: it goes out through the
+outbox (``outbox.due``), which reads the journal. Outside a step each transition is its own
+transaction; inside ``with core.step():`` (the service's loop step) the step's transitions are
+journaled together, in order, in one transaction when the step ends, and the outbox has them
+only after that commit. On start the journal's active alerts are restored, so a restart raises
+nothing twice. Samples come in raw (``ingest``): the key names the vessel,
 and a payload that does not decode, or names another vessel, is refused and counted.
 """
 
 import collections
+import contextlib
 import logging
 import time
 from dataclasses import dataclass, field
@@ -90,6 +94,8 @@ class AggregatorCore:
         self.transitions: collections.Counter[tuple[str, str, str]] = collections.Counter()  # (kind, level, state)
         self.active: dict[str, Alert] = {a.alert_id: a for a in journal.active()}
         self._started_wall_s = time.time() if started_wall_s is None else started_wall_s
+        self.samples: collections.Counter[str] = collections.Counter()  # handed in by ingest, by topic
+        self._step: list[tuple[Alert, float]] | None = None  # a step's transitions, journaled when it ends
         for alert in self.active.values():
             self._restore(alert)
 
@@ -146,14 +152,33 @@ class AggregatorCore:
             alert = msgspec.structs.replace(
                 alert, state="stale"
             )  # inhibited while offline: it fires when the vessel is back
-        self.journal.append(alert, wall_s)  # before anyone hears of it
-        self.outbox.appended()
+        if self._step is not None:
+            self._step.append((alert, wall_s))  # journaled when the step ends, before anyone hears of it
+        else:
+            self.journal.append(alert, wall_s)  # before anyone hears of it
+            self.outbox.appended()
         self.transitions[alert.kind, alert.level, alert.state] += 1
         if alert.state == "resolved":
             self.active.pop(alert.alert_id, None)
         else:
             self.active[alert.alert_id] = alert
         return alert
+
+    @contextlib.contextmanager
+    def step(self):
+        """The transitions made inside are journaled in one transaction as it ends (also when
+        it ends by an error: the core has taken them), and only then handed to the outbox."""
+        if self._step is not None:  # nested: the outer step journals
+            yield
+            return
+        self._step = []
+        try:
+            yield
+        finally:
+            made, self._step = self._step, None
+            if made:
+                self.journal.append_many(made)
+                self.outbox.appended()
 
     # --- inputs -----------------------------------------------------------------------
     def ingest(self, key: str, payload: bytes, encoding: str, wall_s: float) -> list[Alert]:
@@ -162,6 +187,7 @@ class AggregatorCore:
         vessel, topic = self.vessel_of(key)
         if vessel is None:
             return []
+        self.samples[topic] += 1
         if topic == "gnss":
             return self.on_fix_arrival(vessel, wall_s)
         kind = MESSAGES.get(topic)
@@ -318,7 +344,10 @@ class AggregatorCore:
 
     # --- status -----------------------------------------------------------------------
     def status(self, wall_s: float, vessel: str | None = None) -> FleetStatus:
-        vessels = []
+        vessels, alerts = [], collections.defaultdict(list)  # one pass over the active alerts, not one a vessel
+        for alert in self.active.values():
+            if vessel is None or alert.vessel == vessel:
+                alerts[alert.vessel].append(alert)
         for name in sorted(self.vessels if vessel is None else [v for v in [vessel] if v in self.vessels]):
             view, est = self.vessels[name], self.vessels[name].estimate
             vessels.append(
@@ -331,7 +360,7 @@ class AggregatorCore:
                     model=est.model if est else None,
                     port_loss=est.port_loss if est else None,
                     stbd_loss=est.stbd_loss if est else None,
-                    alerts=[a for a in self.active.values() if a.vessel == name],
+                    alerts=alerts.get(name, []),
                 )
             )
         return FleetStatus(wall_time_s=wall_s, vessels=vessels)

@@ -1,6 +1,10 @@
 """The alert journal: every transition appended to SQLite (WAL, synchronous FULL) before it is
 published, so a restarted aggregator knows what is active and raises nothing twice.
 
+A synchronous FULL commit waits for the disk: the aggregator journals the transitions of a
+whole loop step in one transaction (``append_many``), not one per transition, and publishes
+them only once that commit is back. ``commits`` counts the transactions this connection wrote.
+
 The outbox holds the transitions journaled and not yet known to be out (services/aggregator/
 outbox.py decides when one is): a crash, or a transition made while no router was reachable,
 leaves them there for the restarted or reconnected aggregator to publish. At least once,
@@ -45,26 +49,36 @@ class Journal:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(_SCHEMA)
+        self.commits = 0
 
     def append(self, alert: Alert, wall_s: float) -> None:
-        with self._db:  # the transition and its outbox entry in one transaction
+        self.append_many([(alert, wall_s)])
+
+    def append_many(self, rows) -> None:
+        """(transition, wall_s) pairs, in order, with their outbox entries: one transaction,
+        all or none (an error rolls it back and is raised)."""
+        if not rows:
+            return
+        with self._db:  # committed on leaving, rolled back on an error
             self._db.execute("BEGIN")
-            row = self._db.execute(
-                "INSERT INTO transitions (wall_s, alert_id, vessel, kind, side, level, state, t_s, payload)"
-                " VALUES (?,?,?,?,?,?,?,?,?)",
-                (
-                    wall_s,
-                    alert.alert_id,
-                    alert.vessel,
-                    alert.kind,
-                    alert.side,
-                    alert.level,
-                    alert.state,
-                    alert.t_s,
-                    encode(alert, JSON),
-                ),
-            )
-            self._db.execute("INSERT INTO outbox (id) VALUES (?)", (row.lastrowid,))
+            for alert, wall_s in rows:
+                row = self._db.execute(
+                    "INSERT INTO transitions (wall_s, alert_id, vessel, kind, side, level, state, t_s, payload)"
+                    " VALUES (?,?,?,?,?,?,?,?,?)",
+                    (
+                        wall_s,
+                        alert.alert_id,
+                        alert.vessel,
+                        alert.kind,
+                        alert.side,
+                        alert.level,
+                        alert.state,
+                        alert.t_s,
+                        encode(alert, JSON),
+                    ),
+                )
+                self._db.execute("INSERT INTO outbox (id) VALUES (?)", (row.lastrowid,))
+        self.commits += 1
 
     def unpublished(self, after_id: int = 0) -> list[tuple[int, Alert]]:
         """The outbox past ``after_id``, (id, transition) in journal order."""
@@ -77,6 +91,7 @@ class Journal:
     def published_through(self, last_id: int) -> None:
         """The outbox up to ``last_id`` is out."""
         self._db.execute("DELETE FROM outbox WHERE id <= ?", (last_id,))
+        self.commits += 1
 
     def active(self) -> list[Alert]:
         """The latest transition of every alert that is still pending, firing or stale."""
@@ -118,6 +133,7 @@ class Journal:
             " ON CONFLICT (sink) DO UPDATE SET last_id = excluded.last_id",
             (sink, last_id),
         )
+        self.commits += 1
 
     def since(self, wall_s: float = 0.0, vessel: str | None = None) -> list[tuple[float, Alert]]:
         query, args = "SELECT wall_s, payload FROM transitions WHERE wall_s >= ?", [wall_s]

@@ -1,5 +1,6 @@
 """The aggregator's Zenoh shell: estimates, health, fix arrivals and vessel liveliness in;
-alert transitions out on fleet/<v>/alert (after the journal has them); fleet/status answered.
+alert transitions out on fleet/<v>/alert (after the journal has them: a loop step's transitions
+are one journal transaction, and go out once it is committed); fleet/status answered.
 
 Transitions go out from the journal's outbox (services/aggregator/outbox.py), and only while a
 router or peer is connected: a put made during a cut reaches nobody (DESIGN 6), so what a cut
@@ -61,15 +62,16 @@ def run_aggregator(
     try:
         while not stop.is_set():
             now = time.time()
-            # fixes before liveliness: a vessel's last fixes are in flight when its token goes
-            for sample in drain(fixes):
-                core.ingest(str(sample.key_expr), b"", "", now)
-            for sample in drain(alive):
-                core.ingest_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, connected(), now)
-            for channel in (faults, health):
-                for sample in drain(channel):
-                    core.ingest(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
-            core.tick(now)
+            with core.step():  # the step's transitions: one journal transaction, committed before any is put
+                # fixes before liveliness: a vessel's last fixes are in flight when its token goes
+                for sample in drain(fixes):
+                    core.ingest(str(sample.key_expr), b"", "", now)
+                for sample in drain(alive):
+                    core.ingest_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, connected(), now)
+                for channel in (faults, health):
+                    for sample in drain(channel):
+                        core.ingest(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
+                core.tick(now)
             for alert in core.outbox.due(time.monotonic(), connected()):
                 session.put(
                     vessel_key(alert.vessel, "alert"), encode(alert, encoding), encoding=zenoh.Encoding(encoding)
