@@ -1,5 +1,7 @@
 """The aggregator's rules without a network, over a real SQLite journal."""
 
+import random
+
 import pytest
 
 from schemas.codec import JSON, MSGPACK, decode, encode
@@ -337,3 +339,26 @@ def test_outside_a_step_each_transition_is_its_own_commit(journal):
     commits = commits_of(journal)
     feed(core, [(0.3, 0.0)] * 12)
     assert len(commits) == 2 and journal.commits == 2
+
+
+def test_the_shortcut_for_a_vessel_at_rest_judges_as_the_rule_does(journal):
+    # an estimate below every loss threshold is not handed to the trackers while they are all ok
+    # or resolved: the same estimates through judge_estimate itself must make the same alerts
+    from services.alerting.rule import LOSS_KINDS, AlertTracker, judge_estimate
+
+    rng = random.Random(3)
+    core = AggregatorCore(journal)
+    reference = [AlertTracker(r) for r in core.rules if r.kind in LOSS_KINDS]
+    made, expected = [], []
+    for i in range(3000):
+        high = rng.random() < 0.3  # runs of losses around the thresholds, and long quiet stretches
+        port, stbd = (rng.uniform(0.0, 0.6), rng.uniform(0.0, 0.3)) if high else (rng.uniform(0, 0.1), 0.0)
+        if rng.random() < 0.5:
+            port, stbd = stbd, port
+        est = estimate(
+            float(i), port, stbd, excited=rng.random() < 0.9, status=rng.choice(["ok", "ok", "hull_out_of_range"])
+        )
+        made += core.on_fault(est, 1000.0 + i)
+        expected += judge_estimate(reference, est)
+    assert len(expected) > 100 and states(made) == states(expected)
+    assert [(a.t_s, a.since_s, a.value) for a in made] == [(a.t_s, a.since_s, a.value) for a in expected]

@@ -51,6 +51,8 @@ from services.alerting.rule import (
 from services.burstlog import Refusals
 
 HDOP_DEGRADED = 5.0
+KEYS_REMEMBERED = 1 << 18  # parsed keys kept (4 a vessel): past it the memory starts over, never grows
+AT_REST = ("ok", "resolved")
 MESSAGES = {"fault": FaultEstimate, "health": VesselHealth}
 # the aggregator's own alerts: (kind, side, level)
 RESET = ("estimator_reset", None, "warning")
@@ -71,6 +73,11 @@ class VesselView:
     resets: int | None = None  # the estimator's reset count last seen (None: no health yet)
     reset_fired_t_s: float | None = None
     trackers: dict[str, AlertTracker] = field(default_factory=dict)
+    # made once with the view, so that an estimate or a health report costs no lookups by name
+    loss: list[AlertTracker] = field(default_factory=list)  # the loss rules' trackers, in rule order
+    gnss: AlertTracker | None = None
+    stalled_id: str = ""
+    at_rest: bool = True  # every loss tracker ok or resolved (then a low estimate changes none of them)
 
 
 class AggregatorCore:
@@ -96,6 +103,9 @@ class AggregatorCore:
         self._started_wall_s = time.time() if started_wall_s is None else started_wall_s
         self.samples: collections.Counter[str] = collections.Counter()  # handed in by ingest, by topic
         self._step: list[tuple[Alert, float]] | None = None  # a step's transitions, journaled when it ends
+        self._keys: dict[str, tuple[str, str]] = {}  # key -> (vessel, topic), for the keys that parsed
+        # the lowest threshold of the loss rules: an estimate below it on every side moves no tracker at rest
+        self._lowest = min((r.threshold for r in self.rules if r.kind in LOSS_KINDS), default=0.0)
         for alert in self.active.values():
             self._restore(alert)
 
@@ -107,6 +117,10 @@ class AggregatorCore:
             ]
             for rule in rules:
                 view.trackers[alert_id(vessel, rule.kind, rule.side, rule.level)] = AlertTracker(rule)
+            view.loss = [t for t in view.trackers.values() if t.rule.kind in LOSS_KINDS]
+            view.gnss = view.trackers[alert_id(vessel, "gnss_degraded", None, "warning")]
+            view.stalled_id = alert_id(vessel, *STALLED)
+            return view
         return self.vessels[vessel]
 
     def _restore(self, alert: Alert) -> None:
@@ -116,6 +130,7 @@ class AggregatorCore:
         tracker = view.trackers.get(alert.alert_id)
         if tracker is not None:
             tracker.restore("firing" if alert.state == "stale" else alert.state, alert.since_s)
+            view.at_rest = False
         elif alert.kind == "link_lost":
             view.stale = True
             view.link_lost = alert.level == "critical" or view.link_lost
@@ -214,11 +229,18 @@ class AggregatorCore:
         return self.on_alive(vessel, alive, wall_s)
 
     def vessel_of(self, key: str) -> tuple[str | None, str | None]:
+        known = self._keys.get(key)
+        if known is not None:
+            return known
         try:
-            return parse_vessel_key(key)
+            parsed = parse_vessel_key(key)
         except BadKey as bad:
             self.refused(bad.reason, f"a sample on {key}: {bad}")
             return None, None
+        if len(self._keys) >= KEYS_REMEMBERED:  # a sender cycling through vessel ids must not grow it
+            self._keys.clear()
+        self._keys[key] = parsed
+        return parsed
 
     def on_fix_arrival(self, vessel: str, wall_s: float) -> list[Alert]:
         view = self._view(vessel)
@@ -239,18 +261,23 @@ class AggregatorCore:
         view = self._view(est.vessel)
         view.estimate = est
         view.first_fix_wall_s = None  # the estimator is at work: the clock waits for the next fix
-        out = self._unstall(est.vessel, est.t_s, wall_s)
-        trackers = (t for t in view.trackers.values() if t.rule.kind in LOSS_KINDS)
-        return out + [
-            self._record(alert, wall_s) for alert in judge_estimate(trackers, est, est.vessel in self.silenced)
-        ]
+        out = self._unstall(view, est.t_s, wall_s) if self.active else []
+        lowest = self._lowest
+        if view.at_rest and est.port_one_sided < lowest and est.stbd_one_sided < lowest and est.common_loss < lowest:
+            # the common case: every loss rule ok (or resolved) and the estimate below all of them. A
+            # tracker at rest makes no transition and keeps no state on a value below its threshold
+            # (AlertTracker.update): judging it would change nothing. tests/test_aggregator_core.py
+            # checks this against judge_estimate.
+            return out
+        out += [self._record(alert, wall_s) for alert in judge_estimate(view.loss, est, est.vessel in self.silenced)]
+        view.at_rest = all(t.state in AT_REST for t in view.loss)
+        return out
 
     def on_health(self, health: VesselHealth, wall_s: float) -> list[Alert]:
         view = self._view(health.vessel)
         out = []
         degraded = health.gnss.fix == "none" or (health.gnss.hdop is not None and health.gnss.hdop > HDOP_DEGRADED)
-        tracker = view.trackers[alert_id(health.vessel, "gnss_degraded", None, "warning")]
-        out += self._track(health.vessel, tracker, health.t_s, 1.0 if degraded else 0.0, True, wall_s)
+        out += self._track(health.vessel, view.gnss, health.t_s, 1.0 if degraded else 0.0, True, wall_s)
         if view.resets is None:  # the first health after a (re)start is the baseline, not a reset
             view.resets = health.resets
         if health.resets > view.resets:
@@ -289,25 +316,28 @@ class AggregatorCore:
         return [self._record(alert, wall_s)] if alert else []
 
     def _stalled(self, vessel: str) -> Alert | None:
-        return self.active.get(alert_id(vessel, *STALLED))
+        view = self.vessels.get(vessel)
+        return self.active.get(view.stalled_id) if view is not None else None
 
     def _stall(self, vessel, view, wall_s) -> list[Alert]:
         """Fires (or resumes one suspended by a cut) once fixes have flowed for stalled_s
         without an estimate; never while stale: no fixes flow then."""
-        alert = self._stalled(vessel)
-        if view.stale or view.first_fix_wall_s is None or (alert is not None and alert.state == "firing"):
+        if view.stale or view.first_fix_wall_s is None:
             return []
         waited = view.last_fix_wall_s - view.first_fix_wall_s
         if waited < self.stalled_s:
             return []
+        alert = self.active.get(view.stalled_id)
+        if alert is not None and alert.state == "firing":
+            return []
         t = self._vessel_t(view)  # the estimates stopped there
         return [self._emit(vessel, STALLED, "firing", waited, self.stalled_s, t, alert.since_s if alert else t, wall_s)]
 
-    def _unstall(self, vessel, t_s, wall_s) -> list[Alert]:
-        alert = self._stalled(vessel)
+    def _unstall(self, view, t_s, wall_s) -> list[Alert]:
+        alert = self.active.get(view.stalled_id)
         if alert is None:
             return []
-        return [self._emit(vessel, STALLED, "resolved", 0.0, self.stalled_s, t_s, alert.since_s, wall_s)]
+        return [self._emit(alert.vessel, STALLED, "resolved", 0.0, self.stalled_s, t_s, alert.since_s, wall_s)]
 
     @staticmethod
     def _vessel_t(view: VesselView) -> float:

@@ -25,6 +25,9 @@ from services.metrics import DEFAULT_HOST, AggregatorMetrics
 from services.runtime import drain
 
 log = logging.getLogger("propwatch.aggregator")
+# how often the wall-time rules (stale, link lost, stalled) look at every vessel: a look costs
+# about a microsecond a vessel, and those rules count in seconds
+TICK_S = 0.25
 
 
 def run_aggregator(
@@ -37,11 +40,13 @@ def run_aggregator(
     sinks: Sequence[AlertmanagerSink] = (),
     metrics_port: int = 0,
     metrics_host: str = DEFAULT_HOST,
+    tick_s: float = TICK_S,
 ) -> None:
     """``confirm_s``: how long a put must have been out, the link up, to count as out (the
     session's lease and a margin). ``sinks``: the Alertmanagers' senders (``alertmanager_sinks``),
     started here and stopped when the loop ends; their counters stay readable. ``metrics_port``:
-    serve /metrics there (0: not served)."""
+    serve /metrics there (0: not served). ``tick_s``: how often the wall-time rules look at every
+    vessel (at the end of a step, after its inputs)."""
     core.outbox.confirm_s = confirm_s
     fifo = zenoh.handlers.FifoChannel
     faults = session.declare_subscriber(all_vessels("fault"), fifo(50000))
@@ -59,6 +64,7 @@ def run_aggregator(
 
     for sink in sinks:
         sink.start()
+    ticked = -float("inf")
     try:
         while not stop.is_set():
             now = time.time()
@@ -71,7 +77,9 @@ def run_aggregator(
                 for channel in (faults, health):
                     for sample in drain(channel):
                         core.ingest(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
-                core.tick(now)
+                if time.monotonic() - ticked >= tick_s:
+                    core.tick(now)
+                    ticked = time.monotonic()
             for alert in core.outbox.due(time.monotonic(), connected()):
                 session.put(
                     vessel_key(alert.vessel, "alert"), encode(alert, encoding), encoding=zenoh.Encoding(encoding)
