@@ -362,3 +362,18 @@ def test_the_shortcut_for_a_vessel_at_rest_judges_as_the_rule_does(journal):
         expected += judge_estimate(reference, est)
     assert len(expected) > 100 and states(made) == states(expected)
     assert [(a.t_s, a.since_s, a.value) for a in made] == [(a.t_s, a.since_s, a.value) for a in expected]
+
+
+def test_the_replies_of_aggregators_sharded_by_vessel_merge_into_one_fleet(tmp_path):
+    from services.aggregator.core import merge_status
+
+    shards = [AggregatorCore(Journal(str(tmp_path / f"shard-{k}.sqlite"))) for k in range(2)]
+    for i, name in enumerate(["v3", "v1", "v2", "v4"]):
+        feed(shards[i % 2], [(0.3 if name == "v2" else 0.0, 0.0)] * 12, vessel=name)
+    feed(shards[1], [(0.0, 0.0)], t0=50.0, vessel="v1")  # v1 in both: the newer estimate wins
+    merged = merge_status([shards[0].status(2000.0), shards[1].status(2001.0)])
+    assert [v.vessel for v in merged.vessels] == ["v1", "v2", "v3", "v4"] and merged.wall_time_s == 2001.0
+    assert merged.vessels[0].t_s == 50.0 and [a.state for a in merged.vessels[1].alerts] == ["firing"]
+    assert merge_status([]).vessels == []
+    for shard in shards:
+        shard.journal.close()

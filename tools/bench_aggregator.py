@@ -58,7 +58,7 @@ import zenoh  # noqa: E402
 
 from schemas.codec import JSON, MSGPACK, decode, encode  # noqa: E402
 from schemas.keys import all_vessels, vessel_key  # noqa: E402
-from schemas.messages import Alert, GnssFix, GnssQuality, LinkHealth, VesselHealth  # noqa: E402
+from schemas.messages import Alert, FleetStatus, GnssFix, GnssQuality, LinkHealth, VesselHealth  # noqa: E402
 from services.runtime import drain, free_tcp_endpoint  # noqa: E402
 from services.twin.estimate_message import fault_estimate  # noqa: E402
 from tools.bench_pipeline import _config, _percentiles_ms, _vessels, _wait  # noqa: E402
@@ -208,8 +208,8 @@ def _rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def aggregate(endpoint, lease_s, journal_path, for_s, stop, conn, profile_path) -> None:
-    """The real aggregator; a thread answers ``conn`` with its counters (``stats``)."""
+def aggregate(endpoint, lease_s, journal_path, for_s, keys, stop, conn, profile_path) -> None:
+    """The real aggregator on ``keys``; a thread answers ``conn`` with its counters (``stats``)."""
     from services.aggregator.core import AggregatorCore
     from services.aggregator.journal import Journal
     from services.aggregator.outbox import CONFIRM_MARGIN_S
@@ -217,6 +217,59 @@ def aggregate(endpoint, lease_s, journal_path, for_s, stop, conn, profile_path) 
     from services.alerting.rule import default_rules
 
     core = AggregatorCore(Journal(journal_path), default_rules(for_s=for_s, clear_s=for_s), clear_s=for_s)
+    _serve_stats(core, stop, conn)
+    profiler = cProfile.Profile() if profile_path else None
+    with zenoh.open(_config(endpoint, lease_s)) as session:
+        if profiler:
+            profiler.enable()
+        run_aggregator(session, core, stop, confirm_s=lease_s + CONFIRM_MARGIN_S, keys=keys)
+        if profiler:
+            profiler.disable()
+            profiler.dump_stats(profile_path)
+    core.journal.close()
+
+
+class _Counts:
+    """What _serve_stats reads of a receiver that only counts (``receive_raw``)."""
+
+    def __init__(self) -> None:
+        self.samples: dict[str, int] = {}
+        self.refused = self.transitions = None
+
+    class journal:  # noqa: N801
+        commits = 0
+
+
+def receive_raw(endpoint, lease_s, keys, stop, conn) -> None:
+    """The aggregator's subscriptions and its loop's Zenoh calls (key, payload, encoding of every
+    sample), nothing judged: the floor of what a Python aggregator pays a message."""
+    counts = _Counts()
+    _serve_stats(counts, stop, conn)
+    fifo = zenoh.handlers.FifoChannel
+    with zenoh.open(_config(endpoint, lease_s)) as session:
+        channels = [
+            (topic, session.declare_subscriber(f"{k}/{topic}", fifo(50000 if topic != "gnss" else 200000)))
+            for topic in ("gnss", "fault", "health")
+            for k in keys
+        ]
+        status = session.declare_queryable("fleet/status", fifo(100))
+        while not stop.is_set():
+            for topic, channel in channels:
+                n = 0
+                for sample in drain(channel):
+                    str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding)
+                    n += 1
+                if n:
+                    counts.samples[topic] = counts.samples.get(topic, 0) + n
+            for query in drain(status):
+                with query:
+                    empty = encode(FleetStatus(wall_time_s=time.time(), vessels=[]))
+                    query.reply("fleet/status", empty, encoding=zenoh.Encoding(JSON))
+            stop.wait(0.02)
+
+
+def _serve_stats(core, stop, conn) -> None:
+    """A thread that answers ``conn`` with the counters of ``core`` (an AggregatorCore)."""
 
     def stats() -> dict:
         for _ in range(3):
@@ -225,8 +278,8 @@ def aggregate(endpoint, lease_s, journal_path, for_s, stop, conn, profile_path) 
                     "wall_s": time.time(),
                     "cpu_s": _cpu_s(),
                     "samples": dict(core.samples),
-                    "refused": sum(dict(core.refused.counts).values()),
-                    "transitions": sum(dict(core.transitions).values()),
+                    "refused": sum(dict(core.refused.counts).values()) if core.refused else 0,
+                    "transitions": sum(dict(core.transitions).values()) if core.transitions else 0,
                     "commits": core.journal.commits,
                     "rss_mb": _rss_mb(),
                 }
@@ -239,15 +292,6 @@ def aggregate(endpoint, lease_s, journal_path, for_s, stop, conn, profile_path) 
                 conn.send(stats())
 
     threading.Thread(target=answer, daemon=True).start()
-    profiler = cProfile.Profile() if profile_path else None
-    with zenoh.open(_config(endpoint, lease_s)) as session:
-        if profiler:
-            profiler.enable()
-        run_aggregator(session, core, stop, confirm_s=lease_s + CONFIRM_MARGIN_S)
-        if profiler:
-            profiler.disable()
-            profiler.dump_stats(profile_path)
-    core.journal.close()
 
 
 class AlertTap:
@@ -306,6 +350,68 @@ def fsync_ms(directory: str, commits: int = 30) -> float:
 
 
 # --- the run --------------------------------------------------------------------------------
+def shard_keys(shards: int) -> list[list[str]]:
+    """Each shard's key expressions for fleet/<v>: the bench's vessels (b00000...) by their last
+    digit, a digit d to shard d % shards."""
+    if shards == 1:
+        return [["fleet/*"]]
+    if not 1 <= shards <= 10:
+        raise ValueError("--shards must be 1 to 10 (the vessels are shared by their last digit)")
+    return [[f"fleet/b$*{d}" for d in range(10) if d % shards == k] for k in range(shards)]
+
+
+def measure_core(names, encoding: str, rounds: int = 6) -> float:
+    """Microseconds a message of the core alone, no Zenoh: every vessel's estimate and health a
+    round, a round a step (journaled), healthy vessels; the first round (new vessels) not counted."""
+    from services.aggregator.core import AggregatorCore
+    from services.aggregator.journal import Journal
+
+    with tempfile.TemporaryDirectory() as tmp:
+        core = AggregatorCore(Journal(os.path.join(tmp, "core.sqlite")))
+        faults = [(vessel_key(v, "fault"), Template(_estimate(v, T0, 0.02), encoding)) for v in names]
+        healths = [(vessel_key(v, "health"), Template(_health(v, T0), encoding)) for v in names]
+        spent = 0.0
+        for k in range(rounds):
+            batch = [(key, t.at(T0 + k)) for key, t in faults] + [(key, t.at(T0 + k)) for key, t in healths]
+            start = time.perf_counter()
+            with core.step():
+                for key, payload in batch:
+                    core.ingest(key, payload, encoding, 1000.0 + k)
+                core.tick(1000.0 + k)
+            spent += (time.perf_counter() - start) if k else 0.0
+        core.journal.close()
+    return round(1e6 * spent / ((rounds - 1) * 2 * len(names)), 2)
+
+
+def _busy_s() -> tuple[float, float]:
+    """(CPU seconds busy on every core of the machine, seconds of wall) from /proc/stat."""
+    with open("/proc/stat") as f:
+        ticks = [int(x) for x in f.readline().split()[1:]]
+    hz = os.sysconf("SC_CLK_TCK")
+    return (sum(ticks) - ticks[3] - ticks[4]) / hz, time.monotonic()
+
+
+def status_query(session, shards: int, timeout_s: float = 30.0) -> dict:
+    """fleet/status once: every shard's reply, merged; how long it took, how big it was."""
+    from services.aggregator.core import merge_status
+
+    start, replies, size = time.perf_counter(), [], 0
+    for reply in session.get("fleet/status", consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s):
+        if reply.ok is not None:
+            payload = reply.ok.payload.to_bytes()
+            size += len(payload)
+            replies.append(decode(payload, str(reply.ok.encoding), FleetStatus))
+            if len(replies) == shards:
+                break
+    merged = merge_status(replies)
+    return {
+        "ms": round(1000.0 * (time.perf_counter() - start), 1),
+        "replies": len(replies),
+        "vessels": len(merged.vessels),
+        "bytes": size,
+    }
+
+
 def run(args) -> dict:
     ctx = multiprocessing.get_context("spawn")  # a forked child of a Zenoh process gets nothing
     endpoint, names = free_tcp_endpoint(), _vessels(args.vessels)
@@ -313,6 +419,8 @@ def run(args) -> dict:
     result: dict = {
         "vessels": args.vessels,
         "duration_s": args.duration,
+        "mode": "raw" if args.raw else "aggregator",
+        "shards": args.shards,
         "crossing_vessels": len(crossing),
         "fix_hz": args.fix_hz,
         "for_s": args.for_s,
@@ -321,71 +429,98 @@ def run(args) -> dict:
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "encode_us": encode_costs(args.encoding),
+        "core_us_per_msg": measure_core(names, args.encoding),
     }
     tmp = tempfile.mkdtemp(prefix="bench-agg-", dir=args.journal_dir)
-    journal_path = os.path.join(tmp, "alerts.sqlite")
     result["journal_fsync_ms"] = fsync_ms(tmp)
     with zenoh.open(_config(endpoint, args.lease, mode="router")), zenoh.open(_config(endpoint, args.lease)) as session:
         tap = AlertTap(session)
-        stop, (mine, theirs) = ctx.Event(), ctx.Pipe()
-        agg = ctx.Process(
-            target=aggregate, args=(endpoint, args.lease, journal_path, args.for_s, stop, theirs, args.profile)
-        )
-        agg.start()
+        stop, shards = ctx.Event(), []
+        for k, keys in enumerate(shard_keys(args.shards)):
+            mine, theirs = ctx.Pipe()
+            if args.raw:
+                target, targs = receive_raw, (endpoint, args.lease, keys, stop, theirs)
+            else:
+                journal = os.path.join(tmp, f"alerts-{k}.sqlite")
+                profile = f"{args.profile}.{k}" if args.profile and args.shards > 1 else args.profile
+                target, targs = aggregate, (endpoint, args.lease, journal, args.for_s, keys, stop, theirs, profile)
+            proc = ctx.Process(target=target, args=targs)
+            proc.start()
+            shards.append((proc, mine))
 
-        def stats() -> dict:
-            mine.send("stats")
-            if not mine.poll(60):
-                raise RuntimeError("the aggregator did not answer for its counters")
-            return mine.recv()
+        def stats() -> list[dict]:
+            for _, pipe in shards:
+                pipe.send("stats")
+            got = []
+            for _, pipe in shards:
+                if not pipe.poll(60):
+                    raise RuntimeError("an aggregator did not answer for its counters")
+                got.append(pipe.recv())
+            return got
 
-        def taken(s: dict) -> int:
-            return sum(s["samples"].values())
+        def total(snap: list[dict], what: str) -> float:
+            return sum((sum(x["samples"].values()) if what == "samples" else x[what]) for x in snap)
 
         try:
-            from services.commands import query_status
-
-            if not _wait(lambda: query_status(session, 0.5), 60.0):
-                raise RuntimeError("the aggregator did not come up")
-            idle = stats()  # the aggregator waiting, while the publishers start
+            if not _wait(lambda: status_query(session, args.shards, 0.5)["replies"] == args.shards, 60.0):
+                raise RuntimeError("the aggregators did not come up")
+            idle = stats()  # the aggregators waiting, while the publishers start
             procs, done, start_wall = _start(ctx, endpoint, args, names, crossing)
             load0, waited = os.getloadavg(), stats()
             time.sleep(max(0.0, start_wall - time.time()))
-            here0, at_start = _cpu_s(), stats()
+            here0, busy0, at_start = _cpu_s(), _busy_s(), stats()
             results = [done.get(timeout=args.duration + 600) for _ in procs]
+            at_end, here1, busy1, load1 = stats(), _cpu_s(), _busy_s(), os.getloadavg()
             for p in procs:
                 p.join()
-            at_end, here1, load1 = stats(), _cpu_s(), os.getloadavg()
             offered = sum(r[0] for r in results)
             seconds = max(r[1] for r in results)
             final, before, deadline = at_end, -1, time.monotonic() + DRAIN_S
-            while taken(final) < offered and taken(final) != before and time.monotonic() < deadline:
-                before = taken(final)  # a backlog is still being worked off
+            while total(final, "samples") < offered and total(final, "samples") != before:
+                if time.monotonic() > deadline:
+                    break
+                before = total(final, "samples")  # a backlog is still being worked off
                 time.sleep(1.0)
                 final = stats()
-            span = at_end["wall_s"] - at_start["wall_s"]
+            span = at_end[0]["wall_s"] - at_start[0]["wall_s"]
             time.sleep(1.0)  # the last alerts on their way
-            cpu_s = final["cpu_s"] - at_start["cpu_s"]
-            processed = taken(final) - taken(at_start)
+            result["status_query"] = status_query(session, args.shards)
+            taken = total(final, "samples") - total(at_start, "samples")
+            cpu_s = total(final, "cpu_s") - total(at_start, "cpu_s")
+            window_cpu_s = total(at_end, "cpu_s") - total(at_start, "cpu_s")
             result["offered_msgs"] = offered
             result["offered_msgs_per_s"] = round(offered / seconds, 1)
-            result["processed_msgs_per_s"] = round((taken(at_end) - taken(at_start)) / span, 1)
-            result["lost_msgs"] = offered - taken(final)
-            result["refused_msgs"] = final["refused"]
-            result["drain_s"] = round(final["wall_s"] - at_end["wall_s"], 1)
+            result["processed_msgs_per_s"] = round((total(at_end, "samples") - total(at_start, "samples")) / span, 1)
+            result["lost_msgs"] = offered - int(total(final, "samples"))
+            result["refused_msgs"] = int(total(final, "refused"))
+            result["drain_s"] = round(final[0]["wall_s"] - at_end[0]["wall_s"], 1)
             result["aggregator_cpu_s"] = round(cpu_s, 2)
-            result["aggregator_cpu_us_per_msg"] = round(1e6 * cpu_s / max(1, processed), 2)
-            result["aggregator_cpu_share"] = round((at_end["cpu_s"] - at_start["cpu_s"]) / span, 3)
+            result["aggregator_cpu_us_per_msg"] = round(1e6 * cpu_s / max(1, taken), 2)
+            result["aggregator_cpu_share"] = round(window_cpu_s / span, 3)
             result["aggregator_idle_cpu_share"] = round(
-                (waited["cpu_s"] - idle["cpu_s"]) / (waited["wall_s"] - idle["wall_s"]), 3
+                (total(waited, "cpu_s") - total(idle, "cpu_s")) / (waited[0]["wall_s"] - idle[0]["wall_s"]), 3
             )
-            transitions = at_end["transitions"] - at_start["transitions"]
-            commits = at_end["commits"] - at_start["commits"]
+            if args.shards > 1:
+                result["per_shard"] = [
+                    {
+                        "msgs_per_s": round((sum(e["samples"].values()) - sum(s0["samples"].values())) / span, 1),
+                        "cpu_share": round((e["cpu_s"] - s0["cpu_s"]) / span, 3),
+                        "cpu_us_per_msg": round(
+                            1e6
+                            * (f["cpu_s"] - s0["cpu_s"])
+                            / max(1, sum(f["samples"].values()) - sum(s0["samples"].values())),
+                            2,
+                        ),
+                    }
+                    for s0, e, f in zip(at_start, at_end, final, strict=True)
+                ]
+            transitions = total(at_end, "transitions") - total(at_start, "transitions")
+            commits = total(at_end, "commits") - total(at_start, "commits")
             result["journal"] = {
                 "transitions_per_s": round(transitions / span, 1),
                 "commits_per_s": round(commits / span, 1),
                 "transitions_per_commit": round(transitions / commits, 2) if commits else None,
-                "transitions_total": final["transitions"],
+                "transitions_total": int(total(final, "transitions")),
             }
             firing_puts = {k: v for r in results for k, v in r[3].items()}
             got = [(tap.firing[k] - put) for k, put in firing_puts.items() if k in tap.firing]
@@ -393,18 +528,24 @@ def run(args) -> dict:
             result["alerts_timed"] = len(got)
             result["alerts_missing"] = len(firing_puts) - len(got)
             result["alerts_heard"] = dict(tap.states)
-            result["rss_mb"] = round(final["rss_mb"], 1)
+            result["rss_mb"] = [round(x["rss_mb"], 1) for x in final]
+            publishers = sum(r[2] for r in results) / seconds
+            here = (here1 - here0) / seconds
+            busy = (busy1[0] - busy0[0]) / (busy1[1] - busy0[1])
             result["load"] = {
-                "publishers_cpu_per_s": round(sum(r[2] for r in results) / seconds, 3),
-                "router_and_tap_cpu_per_s": round((here1 - here0) / seconds, 3),
+                "publishers_cpu_per_s": round(publishers, 3),
+                "router_and_tap_cpu_per_s": round(here, 3),
+                "machine_busy_cores": round(busy, 2),
+                "others_busy_cores": round(busy - publishers - here - result["aggregator_cpu_share"], 2),
                 "loadavg_before": [round(x, 2) for x in load0],
                 "loadavg_after": [round(x, 2) for x in load1],
             }
         finally:
             stop.set()
-            agg.join(timeout=30)
-            if agg.is_alive():
-                agg.kill()
+            for proc, _ in shards:
+                proc.join(timeout=30)
+                if proc.is_alive():
+                    proc.kill()
             tap.close()
     if args.profile:
         result["profile"] = args.profile
@@ -463,11 +604,13 @@ def main() -> None:
     parser.add_argument("--lease", type=float, default=10.0, help="Zenoh lease, s")
     parser.add_argument("--encoding", default=JSON, choices=(JSON, MSGPACK))
     parser.add_argument("--journal-dir", default=None, help="where the temp journal goes (default: the temp dir)")
+    parser.add_argument("--shards", type=int, default=1, help="aggregators sharded by vessel, a journal each")
+    parser.add_argument("--raw", action="store_true", help="receivers that only take the samples: the floor")
     parser.add_argument("--profile", help="cProfile the aggregator's process into this file (and print its top)")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     args = parser.parse_args()
     result = run(args)
-    if args.profile:
+    if args.profile and args.shards == 1 and not args.raw:
         print_profile(args.profile)
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
 

@@ -394,3 +394,18 @@ class AggregatorCore:
                 )
             )
         return FleetStatus(wall_time_s=wall_s, vessels=vessels)
+
+
+def merge_status(replies) -> FleetStatus:
+    """fleet/status as aggregators sharded by vessel answer it, one reply each: all their
+    vessels, sorted. A vessel in two replies (shards whose keys overlap, or two sites judging the
+    same fleet) is listed once, as the reply with its newest estimate has it."""
+    replies = list(replies)
+    best: dict[str, VesselStatus] = {}
+    for reply in replies:
+        for vessel in reply.vessels:
+            known = best.get(vessel.vessel)
+            if known is None or (vessel.t_s or -float("inf")) > (known.t_s or -float("inf")):
+                best[vessel.vessel] = vessel
+    wall = max((r.wall_time_s for r in replies), default=0.0)
+    return FleetStatus(wall_time_s=wall, vessels=[best[name] for name in sorted(best)])

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import zenoh
 
 from schemas.codec import JSON, encode
-from schemas.keys import FLEET_STATUS, all_vessels, vessel_key
+from schemas.keys import FLEET_STATUS, vessel_key
 from services.aggregator.alertmanager import AlertmanagerSink, stop_sinks
 from services.aggregator.core import AggregatorCore
 from services.aggregator.outbox import CONFIRM_S
@@ -41,20 +41,31 @@ def run_aggregator(
     metrics_port: int = 0,
     metrics_host: str = DEFAULT_HOST,
     tick_s: float = TICK_S,
+    keys: Sequence[str] = ("fleet/*",),
 ) -> None:
     """``confirm_s``: how long a put must have been out, the link up, to count as out (the
     session's lease and a margin). ``sinks``: the Alertmanagers' senders (``alertmanager_sinks``),
     started here and stopped when the loop ends; their counters stay readable. ``metrics_port``:
     serve /metrics there (0: not served). ``tick_s``: how often the wall-time rules look at every
-    vessel (at the end of a step, after its inputs)."""
+    vessel (at the end of a step, after its inputs). ``keys``: the vessels this aggregator judges,
+    key expressions for fleet/<v> (e.g. ``fleet/site-a-*``, ``fleet/$*0``): aggregators sharded by
+    vessel each take a part of the key space, with a journal of their own, and each answers
+    fleet/status for its vessels (``merge_status`` joins the replies)."""
+    keys = list(keys)
+    if not keys or any(not k.startswith("fleet/") or k.count("/") != 1 for k in keys):
+        raise ValueError(f"keys must be key expressions for fleet/<vessel>, e.g. fleet/*, got {keys!r}")
     core.outbox.confirm_s = confirm_s
     fifo = zenoh.handlers.FifoChannel
-    faults = session.declare_subscriber(all_vessels("fault"), fifo(50000))
-    health = session.declare_subscriber(all_vessels("health"), fifo(50000))
-    fixes = session.declare_subscriber(all_vessels("gnss"), fifo(200000))  # arrival times only
-    alive = session.liveliness().declare_subscriber(all_vessels("alive"), fifo(10000), history=True)
+
+    def each(topic, declare):
+        return [declare(f"{k}/{topic}") for k in keys]
+
+    faults = each("fault", lambda k: session.declare_subscriber(k, fifo(50000)))
+    health = each("health", lambda k: session.declare_subscriber(k, fifo(50000)))
+    fixes = each("gnss", lambda k: session.declare_subscriber(k, fifo(200000)))  # arrival times only
+    alive = each("alive", lambda k: session.liveliness().declare_subscriber(k, fifo(10000), history=True))
     fleet_q = session.declare_queryable(FLEET_STATUS, fifo(1000))
-    vessel_q = session.declare_queryable(all_vessels("status"), fifo(1000))
+    vessel_q = each("status", lambda k: session.declare_queryable(k, fifo(1000)))
     metrics = AggregatorMetrics(core, session).serve(metrics_port, metrics_host)
     metrics.alertmanagers(sinks)
     log.info("aggregator up; %d active alerts from %s", len(core.active), core.journal.path)
@@ -70,11 +81,13 @@ def run_aggregator(
             now = time.time()
             with core.step():  # the step's transitions: one journal transaction, committed before any is put
                 # fixes before liveliness: a vessel's last fixes are in flight when its token goes
-                for sample in drain(fixes):
-                    core.ingest(str(sample.key_expr), b"", "", now)
-                for sample in drain(alive):
-                    core.ingest_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, connected(), now)
-                for channel in (faults, health):
+                for channel in fixes:
+                    for sample in drain(channel):
+                        core.ingest(str(sample.key_expr), b"", "", now)
+                for channel in alive:
+                    for sample in drain(channel):
+                        core.ingest_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, connected(), now)
+                for channel in faults + health:
                     for sample in drain(channel):
                         core.ingest(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), now)
                 if time.monotonic() - ticked >= tick_s:
@@ -90,7 +103,7 @@ def run_aggregator(
             for query in drain(fleet_q):
                 with query:
                     query.reply(FLEET_STATUS, encode(core.status(now), encoding), encoding=zenoh.Encoding(encoding))
-            for query in drain(vessel_q):
+            for query in (q for channel in vessel_q for q in drain(channel)):
                 with query:
                     vessel, _ = core.vessel_of(str(query.key_expr))
                     if vessel:
@@ -104,6 +117,6 @@ def run_aggregator(
     finally:
         stop_sinks(sinks)
         metrics.close()
-        for entity in (faults, health, fixes, alive, fleet_q, vessel_q):
+        for entity in (*faults, *health, *fixes, *alive, fleet_q, *vessel_q):
             entity.undeclare()
         log.info("aggregator down; refused %s", dict(core.refused.counts) or "nothing")
