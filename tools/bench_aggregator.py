@@ -24,6 +24,7 @@ Prints one JSON object:
   1e6 / it is what one aggregator holds on a core of its own; aggregator_cpu_share: its CPU
   seconds per wall second of the window (1.0 is a whole core); aggregator_idle_cpu_share: the
   same while it waited for the publishers, no message flowing (its loop and Zenoh at rest);
+- core_us_per_msg: the core alone, in this process, no Zenoh (``measure_core``);
 - journal: transitions and SQLite commits (the journal connection's own count) a second over the
   window, transitions per commit, and fsync_ms: one synchronous FULL commit of the same journal
   on the same disk, measured alone before the run;
@@ -114,14 +115,14 @@ def encode_costs(encoding: str, n: int = 20000) -> dict:
     est = _estimate("b00001", T0, 0.02)
     template = Template(est, encoding)
     assert decode(template.at(T0 + 0.5), encoding, type(est)) == msgspec.structs.replace(est, t_s=T0 + 0.5)
-    start = time.perf_counter()
+    start = time.process_time()
     for i in range(n):
         encode(msgspec.structs.replace(est, t_s=T0 + i), encoding)
-    replaced = time.perf_counter() - start
-    start = time.perf_counter()
+    replaced = time.process_time() - start
+    start = time.process_time()
     for i in range(n):
         template.at(T0 + i)
-    spliced = time.perf_counter() - start
+    spliced = time.process_time() - start
     return {"replace_and_encode": round(1e6 * replaced / n, 2), "splice": round(1e6 * spliced / n, 2)}
 
 
@@ -362,7 +363,8 @@ def shard_keys(shards: int) -> list[list[str]]:
 
 def measure_core(names, encoding: str, rounds: int = 6) -> float:
     """Microseconds a message of the core alone, no Zenoh: every vessel's estimate and health a
-    round, a round a step (journaled), healthy vessels; the first round (new vessels) not counted."""
+    round, a round a step (journaled), healthy vessels; the first round (new vessels) not counted.
+    CPU time (process_time), not wall: the machine's other load does not count in it."""
     from services.aggregator.core import AggregatorCore
     from services.aggregator.journal import Journal
 
@@ -373,12 +375,12 @@ def measure_core(names, encoding: str, rounds: int = 6) -> float:
         spent = 0.0
         for k in range(rounds):
             batch = [(key, t.at(T0 + k)) for key, t in faults] + [(key, t.at(T0 + k)) for key, t in healths]
-            start = time.perf_counter()
+            start = time.process_time()
             with core.step():
                 for key, payload in batch:
                     core.ingest(key, payload, encoding, 1000.0 + k)
                 core.tick(1000.0 + k)
-            spent += (time.perf_counter() - start) if k else 0.0
+            spent += (time.process_time() - start) if k else 0.0
         core.journal.close()
     return round(1e6 * spent / ((rounds - 1) * 2 * len(names)), 2)
 

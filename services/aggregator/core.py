@@ -110,7 +110,8 @@ class AggregatorCore:
             self._restore(alert)
 
     def _view(self, vessel: str) -> VesselView:
-        if vessel not in self.vessels:
+        view = self.vessels.get(vessel)
+        if view is None:
             view = self.vessels[vessel] = VesselView()
             rules = self.rules + [
                 AlertRule("gnss_degraded", None, "warning", 0.5, clear_s=self.clear_s, hysteresis=0.0)
@@ -120,8 +121,7 @@ class AggregatorCore:
             view.loss = [t for t in view.trackers.values() if t.rule.kind in LOSS_KINDS]
             view.gnss = view.trackers[alert_id(vessel, "gnss_degraded", None, "warning")]
             view.stalled_id = alert_id(vessel, *STALLED)
-            return view
-        return self.vessels[vessel]
+        return view
 
     def _restore(self, alert: Alert) -> None:
         view = self._view(alert.vessel)
