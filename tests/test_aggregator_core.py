@@ -377,3 +377,21 @@ def test_the_replies_of_aggregators_sharded_by_vessel_merge_into_one_fleet(tmp_p
     assert merge_status([]).vessels == []
     for shard in shards:
         shard.journal.close()
+
+
+def test_the_journal_is_told_what_is_out_once_a_second_not_once_a_step(tmp_path):
+    core = AggregatorCore(Journal(str(tmp_path / "alerts.sqlite")))
+    core.outbox.due(0.0, True)
+    steps = [100.0 + i / 50 for i in range(150)]  # 3 s of loop steps at 50 Hz, a transition each
+    for i, now in enumerate(steps):
+        with core.step():
+            core.on_fault(estimate(0.0, 0.3, vessel=f"v{i}"), now)
+        assert len(core.outbox.due(now, True)) == 1
+    appended = core.journal.commits
+    assert appended == 150
+    for now in steps:  # confirm_s later, each step finds puts that are out now
+        core.outbox.due(now + core.outbox.confirm_s, True)
+    assert core.journal.commits - appended <= 4  # once a second, not 150 times
+    core.outbox.close()
+    assert core.journal.unpublished() == []  # a clean stop tells it all
+    core.journal.close()
