@@ -1,5 +1,7 @@
 """The aggregator's rules without a network, over a real SQLite journal."""
 
+import random
+
 import pytest
 
 from schemas.codec import JSON, MSGPACK, decode, encode
@@ -292,3 +294,104 @@ def test_a_token_that_goes_while_our_own_link_is_down_blames_no_vessel(journal):
     core.ingest("fleet/v1/gnss", b"", "", 1000.0)
     assert core.ingest_alive("fleet/v1/alive", False, False, 1001.0) == [] and not core.vessels["v1"].stale
     assert states(core.ingest_alive("fleet/v1/alive", False, True, 1002.0)) == [("link_lost", None, "warning", "stale")]
+
+
+def commits_of(journal) -> list[str]:
+    """The COMMITs the journal's connection runs from now on."""
+    seen: list[str] = []
+    journal._db.set_trace_callback(lambda sql: seen.append(sql) if sql.strip().upper() == "COMMIT" else None)
+    return seen
+
+
+def test_a_step_journals_all_its_transitions_in_one_commit_and_the_outbox_has_them_only_after_it(tmp_path):
+    path = str(tmp_path / "alerts.sqlite")
+    core = AggregatorCore(Journal(path))
+    core.outbox.due(0.0, True)  # what a crash left: nothing
+    commits = commits_of(core.journal)
+    fleet = [f"v{i}" for i in range(50)]
+    made = []
+    with core.step():
+        for i in range(12):  # every vessel goes pending, then fires: 100 transitions in the step
+            for vessel in fleet:
+                made += core.on_fault(estimate(float(i), 0.3, 0.0, vessel=vessel), 1000.0 + i)
+        assert commits == [] and core.outbox.due(1.0, True) == []  # nothing journaled yet: nothing to put
+    assert len(made) == 100 and len(commits) == 1 and core.journal.commits == 1
+    due = core.outbox.due(2.0, True)
+    assert [(a.alert_id, a.state) for a in due] == [(a.alert_id, a.state) for a in made]  # in order
+    fresh = Journal(path)  # another connection sees them all, committed
+    assert [encode(a, JSON) for _, a in fresh.since()] == [encode(a, JSON) for a in made]
+    assert len(fresh.unpublished()) == 100 and len(fresh.active()) == 50
+    fresh.close()
+    core.journal.close()
+
+
+def test_a_step_that_ends_by_an_error_still_journals_what_the_core_took(journal):
+    core = AggregatorCore(journal)
+    with pytest.raises(RuntimeError), core.step():
+        feed(core, [(0.3, 0.0)] * 12)
+        raise RuntimeError("a bug in the loop")
+    assert [a.state for _, a in journal.since()] == ["pending", "firing"]
+    assert list(core.active) == ["v1/propeller_loss/port/warning"]
+
+
+def test_outside_a_step_each_transition_is_its_own_commit(journal):
+    core = AggregatorCore(journal)
+    commits = commits_of(journal)
+    feed(core, [(0.3, 0.0)] * 12)
+    assert len(commits) == 2 and journal.commits == 2
+
+
+def test_the_shortcut_for_a_vessel_at_rest_judges_as_the_rule_does(journal):
+    # an estimate below every loss threshold is not handed to the trackers while they are all ok
+    # or resolved: the same estimates through judge_estimate itself must make the same alerts
+    from services.alerting.rule import LOSS_KINDS, AlertTracker, judge_estimate
+
+    rng = random.Random(3)
+    core = AggregatorCore(journal)
+    reference = [AlertTracker(r) for r in core.rules if r.kind in LOSS_KINDS]
+    made, expected = [], []
+    for i in range(3000):
+        high = rng.random() < 0.3  # runs of losses around the thresholds, and long quiet stretches
+        port, stbd = (rng.uniform(0.0, 0.6), rng.uniform(0.0, 0.3)) if high else (rng.uniform(0, 0.1), 0.0)
+        if rng.random() < 0.5:
+            port, stbd = stbd, port
+        est = estimate(
+            float(i), port, stbd, excited=rng.random() < 0.9, status=rng.choice(["ok", "ok", "hull_out_of_range"])
+        )
+        made += core.on_fault(est, 1000.0 + i)
+        expected += judge_estimate(reference, est)
+    assert len(expected) > 100 and states(made) == states(expected)
+    assert [(a.t_s, a.since_s, a.value) for a in made] == [(a.t_s, a.since_s, a.value) for a in expected]
+
+
+def test_the_replies_of_aggregators_sharded_by_vessel_merge_into_one_fleet(tmp_path):
+    from services.aggregator.core import merge_status
+
+    shards = [AggregatorCore(Journal(str(tmp_path / f"shard-{k}.sqlite"))) for k in range(2)]
+    for i, name in enumerate(["v3", "v1", "v2", "v4"]):
+        feed(shards[i % 2], [(0.3 if name == "v2" else 0.0, 0.0)] * 12, vessel=name)
+    feed(shards[1], [(0.0, 0.0)], t0=50.0, vessel="v1")  # v1 in both: the newer estimate wins
+    merged = merge_status([shards[0].status(2000.0), shards[1].status(2001.0)])
+    assert [v.vessel for v in merged.vessels] == ["v1", "v2", "v3", "v4"] and merged.wall_time_s == 2001.0
+    assert merged.vessels[0].t_s == 50.0 and [a.state for a in merged.vessels[1].alerts] == ["firing"]
+    assert merge_status([]).vessels == []
+    for shard in shards:
+        shard.journal.close()
+
+
+def test_the_journal_is_told_what_is_out_once_a_second_not_once_a_step(tmp_path):
+    core = AggregatorCore(Journal(str(tmp_path / "alerts.sqlite")))
+    core.outbox.due(0.0, True)
+    steps = [100.0 + i / 50 for i in range(150)]  # 3 s of loop steps at 50 Hz, a transition each
+    for i, now in enumerate(steps):
+        with core.step():
+            core.on_fault(estimate(0.0, 0.3, vessel=f"v{i}"), now)
+        assert len(core.outbox.due(now, True)) == 1
+    appended = core.journal.commits
+    assert appended == 150
+    for now in steps:  # confirm_s later, each step finds puts that are out now
+        core.outbox.due(now + core.outbox.confirm_s, True)
+    assert core.journal.commits - appended <= 4  # once a second, not 150 times
+    core.outbox.close()
+    assert core.journal.unpublished() == []  # a clean stop tells it all
+    core.journal.close()
