@@ -8,7 +8,7 @@ import pytest
 from services.twin.geodesy import NedOrigin
 from services.twin.models import KinematicModel, plant_step
 from services.twin.otter_params import OtterParams
-from services.twin.twin import FixRejected, Twin, TwinConfig
+from services.twin.twin import HELD_COURSE_VAR_RAD2, FixRejected, Twin, TwinConfig
 
 ORIGIN = NedOrigin(63.43, 10.40)
 
@@ -219,3 +219,14 @@ def test_beyond_the_speeds_its_hull_was_learned_at_the_twin_says_so():
             est = twin.feed(0.2 * k, float(lat), float(lon), sog, 0.0, commands=(rpm, rpm))
         speeds[sog] = est.status
     assert speeds == {1.5: "ok", 0.8: "hull_out_of_range"}
+
+
+def test_the_course_weighs_less_as_the_speed_falls_and_nothing_once_held():
+    # a receiver's COG is the direction of the velocity whose length is its SOG: its error is
+    # about the SOG error over the speed, so a slow vessel's COG is worth less (and a held one nothing)
+    group = Twin(TwinConfig(model="otter")).group
+    sog = np.array([3.0, 1.5, 0.8, 0.3, 0.1])
+    extra = group._course_extra_var(sog, sog < 0.2)
+    assert extra[0] == 0.0  # R's 1 deg is more than 0.05 m/s over 3 m/s
+    assert extra[2] == pytest.approx(0.05**2 / 0.8**2 - math.radians(1.0) ** 2)
+    assert np.all(np.diff(extra[:4]) > 0.0) and extra[4] == HELD_COURSE_VAR_RAD2

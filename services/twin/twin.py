@@ -285,7 +285,7 @@ class TwinGroup:
         )
         u = self._step_inputs(s, t, a, r, hull, None if inputs is None else (inputs[0][ok], inputs[1][ok]))
         r_extra = np.zeros((len(s), self.bank.m))
-        r_extra[:, self.model.angle_states[: self.bank.m]] = np.where(low_speed, HELD_COURSE_VAR_RAD2, 0.0)[:, None]
+        r_extra[:, self.model.state_names.index("course_rad")] = self._course_extra_var(sog_mps[ok], low_speed)
         if commands is not None:
             given = commands[1][ok]
             set_command(self.shafts, s[given], t[given], commands[0][ok][given], self._hull(s[given]))
@@ -415,6 +415,18 @@ class TwinGroup:
         theta's own for the otter model; for the kinematic model both sides rest on both
         directions, so the weaker one."""
         return level if self.otter else np.repeat(level.min(axis=1)[:, None], 2, axis=1)
+
+    def _course_extra_var(self, sog_mps, low_speed) -> np.ndarray:
+        """What each fix adds to the course row's variance: a receiver's COG is the direction of
+        the velocity its SOG is the length of, so its error is about the SOG error over the speed
+        (R's speed sigma / SOG, rad): above R's own course variance at speeds below ~3 m/s, and
+        HELD_COURSE_VAR_RAD2 once the course is held."""
+        r = np.broadcast_to(np.asarray(self.config.tuning.r0, dtype=float), (self.bank.m,))
+        names = self.model.state_names
+        speed_var, course_var = r[names.index("speed_mps")], r[names.index("course_rad")]
+        floor = max(self.config.inputs.min_speed_mps, 1e-3)
+        from_speed = np.maximum(speed_var / np.maximum(sog_mps, floor) ** 2 - course_var, 0.0)
+        return np.where(low_speed, HELD_COURSE_VAR_RAD2, from_speed)
 
     def _outside_hull(self, slots, speed_mps) -> np.ndarray:
         """Whether each vessel runs beyond the speeds its hull was learned at."""
