@@ -1,9 +1,14 @@
-"""A whole log through one twin, offline: per-propeller estimates over time, a summary and
+"""Whole logs through the twin, offline: per-propeller estimates over time, a summary and
 every alert, with the aggregator's rule (``propwatch analyze``).
 
+``analyze_many`` runs many logs as one batched fleet (``services.analysis.batch``: one
+``TwinGroup`` per model, each log a slot with its own hull, fixes merged by time); ``analyze``
+is a fleet of one, so a log gives the same report alone or in a batch.
+
 Fixes are any objects with t_s, lat_deg, lon_deg, sog_mps, cog_deg and optional
-port_rpm_cmd, stbd_rpm_cmd. With ``learn_s`` the first seconds of the log itself are declared
-healthy: the hull is learned from them and frozen, and nothing is judged before they end.
+port_rpm_cmd, stbd_rpm_cmd (and port_rpm_meas, stbd_rpm_meas). With ``learn_s`` the first
+seconds of each log itself are declared healthy: its hull is learned from them and frozen, and
+nothing is judged before they end.
 """
 
 from collections import Counter
@@ -12,12 +17,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.messages import Alert, FaultEstimate, GnssFix
-from services.alerting.rule import AlertTracker, default_rules, judge_estimate
+from services.analysis.batch import LogColumns, LogRun, estimate_of, run_logs
 from services.twin.calibration import Calibration, calibrate
-from services.twin.estimate_message import fault_estimate
 from services.twin.otter_params import OtterParams
 from services.twin.thrust import SIDES
-from services.twin.twin import FixRejected, Twin, TwinConfig
+from services.twin.twin import TwinConfig
 
 FINAL_WINDOW_S = 30.0
 
@@ -64,10 +68,33 @@ class AnalysisResult:
     duration_s: float
     fixes_used: int
     rejected: Counter
-    trace: list[TracePoint] = field(default_factory=list)
     transitions: list[Alert] = field(default_factory=list)  # every alert transition, in order
     sides: dict = field(default_factory=dict)
     calibration: Calibration | None = None
+    t_first_s: float = 0.0  # the first used fix's time
+    run: LogRun | None = None  # the estimates' columns
+    fixes: LogColumns | None = None  # the log's
+    _trace: list | None = field(default=None, repr=False)
+
+    @property
+    def trace(self) -> list[TracePoint]:
+        """Every used fix and its estimate as messages, built on first use (the trace CSV and
+        the recording need them; the report does not)."""
+        if self._trace is None:
+            run, cols, names = self.run, self.fixes, None
+            self._trace = []
+            for j, k in enumerate(run.k.tolist()):
+                names = names or _state_names(self.model)
+                estimate = estimate_of(run, j, self.model, state=dict(zip(names, run.x[j].tolist())))
+                fix = GnssFix(
+                    t_s=float(cols.t_s[k]),
+                    lat_deg=float(cols.lat_deg[k]),
+                    lon_deg=float(cols.lon_deg[k]),
+                    sog_mps=float(cols.sog_mps[k]),
+                    cog_deg=float(cols.cog_deg[k]),
+                )
+                self._trace.append(TracePoint(fix, estimate))
+        return self._trace
 
     @property
     def alerts(self) -> list[dict]:
@@ -102,6 +129,12 @@ class AnalysisResult:
         }
 
 
+def _state_names(model: str) -> tuple:
+    from services.twin.models import MODELS
+
+    return tuple(MODELS[model]().state_names)
+
+
 def has_commands(fixes) -> bool:
     return bool(fixes) and all(f.port_rpm_cmd is not None and f.stbd_rpm_cmd is not None for f in fixes)
 
@@ -121,8 +154,54 @@ def analyze(
     learn_s: float = 0.0,
     rules=None,
     vessel: str = "vessel",
+    progress=None,
 ) -> AnalysisResult:
-    fixes = list(fixes)
+    """One log: a fleet of one (``analyze_many``); raises ValueError when it cannot be analyzed."""
+    (result,) = analyze_many([(vessel, fixes)], model, hull, learn_s, rules, progress)
+    if isinstance(result, ValueError):
+        raise result
+    return result
+
+
+def analyze_many(
+    logs,
+    model: str = "auto",
+    hull: OtterParams = OtterParams(),
+    learn_s: float = 0.0,
+    rules=None,
+    progress=None,
+) -> list:
+    """Logs, (vessel, fixes) each, as one batched fleet: one TwinGroup per model (``model``:
+    auto, kinematic or otter, for every log), each log with ``hull`` or, with ``learn_s``, the
+    hull learned from its own first seconds. Per log, in order, its AnalysisResult, or the
+    ValueError that says why it could not be analyzed (no fix, no commands for the otter
+    model or for learning, no usable fix). ``progress(n)`` is told each group call's fixes."""
+    out: list = [None] * len(logs)
+    prepared = {}  # model -> [(index, vessel, columns, hull, t0, calibration)]
+    for i, (vessel, fixes) in enumerate(logs):
+        try:
+            prepared_log = _prepare(list(fixes), model, hull, learn_s)
+        except ValueError as error:
+            out[i] = error
+            continue
+        prepared.setdefault(prepared_log[0], []).append((i, vessel, *prepared_log[1:]))
+    for name, members in prepared.items():
+        runs = run_logs(
+            TwinConfig(model=name),
+            [m[2] for m in members],
+            [m[3] for m in members],
+            [m[1] for m in members],
+            judged_from_s=[m[4] + learn_s for m in members],
+            rules=rules,
+            progress=progress,
+        )
+        for (i, _, cols, _, t0, calibration), run in zip(members, runs):
+            out[i] = _result(name, cols, t0, calibration, run)
+    return out
+
+
+def _prepare(fixes, model: str, hull: OtterParams, learn_s: float):
+    """(model, columns, hull, t0, calibration) of one log, or ValueError."""
     if not fixes:
         raise ValueError("no fixes to analyze")
     model = choose_model(fixes, model)
@@ -137,55 +216,43 @@ def analyze(
             hull,
         )
         hull = calibration.params
-    twin = Twin(TwinConfig(model=model, hull=hull))
-    trackers = [AlertTracker(rule) for rule in (rules or default_rules())]
-    result = AnalysisResult(model, round(float(fixes[-1].t_s - t0), 3), 0, twin.rejections, calibration=calibration)
-    for fix in fixes:
-        commands = (fix.port_rpm_cmd, fix.stbd_rpm_cmd) if model == "otter" else None
-        try:
-            measured = (
-                getattr(fix, "port_rpm_meas", None),
-                getattr(fix, "stbd_rpm_meas", None),
-            )  # where the log has them
-            if commands and measured != (None, None):  # measured shaft speeds: the shafts' state
-                twin.command(fix.t_s, *commands, *measured)
-            est = twin.feed(fix.t_s, fix.lat_deg, fix.lon_deg, fix.sog_mps, fix.cog_deg, commands=commands)
-        except FixRejected:
-            continue  # counted in twin.rejections
-        result.fixes_used += 1
-        estimate = fault_estimate(
-            vessel,
-            est.t_s,
-            est.model,
-            est.status,
-            *([d[side] for side in SIDES] for d in (est.loss, est.loss_std, est.side_excited, est.side_excitation)),
-            judged=est.t_s >= t0 + learn_s,
-            state=est.state,
-        )
-        gnss = GnssFix(t_s=fix.t_s, lat_deg=fix.lat_deg, lon_deg=fix.lon_deg, sog_mps=fix.sog_mps, cog_deg=fix.cog_deg)
-        result.trace.append(TracePoint(gnss, estimate))
-        result.transitions += judge_estimate(trackers, estimate)
-    if not result.fixes_used:
-        raise ValueError(f"no usable fix: rejected {dict(twin.rejections)}")
-    result.sides = _summarise(result.trace, twin)
-    return result
+    return model, LogColumns.from_fixes(fixes, commands=model == "otter"), hull, t0, calibration
 
 
-def _summarise(trace: list[TracePoint], twin: Twin) -> dict:
+def _result(model: str, cols: LogColumns, t0: float, calibration, run: LogRun):
+    if not len(run.k):
+        return ValueError(f"no usable fix: rejected {dict(run.rejected)}")
+    return AnalysisResult(
+        model,
+        round(float(cols.t_s[-1] - t0), 3),
+        len(run.k),
+        run.rejected,
+        transitions=run.transitions,
+        sides=_summarise(run),
+        calibration=calibration,
+        t_first_s=float(run.t_s[0]),
+        run=run,
+        fixes=cols,
+    )
+
+
+def _summarise(run: LogRun) -> dict:
     """Per side, of the judged estimates (those the alert rule takes): the median loss over the
     last 30 s, the largest, and the share of estimates judged (None where nothing was); and,
     apart, the largest raw estimate, unjudged ones included (what the filter said while it
     could not tell), and the last excitation."""
     sides = {}
-    t_end = trace[-1].estimate.t_s
-    for side in SIDES:
-        judged = [p.estimate for p in trace if getattr(p.estimate, f"{side}_excited")]
-        final = [getattr(e, f"{side}_loss") for e in judged if e.t_s >= t_end - FINAL_WINDOW_S]
+    t_end = run.t_s[-1]
+    final_window = run.t_s >= t_end - FINAL_WINDOW_S
+    for s, side in enumerate(SIDES):
+        judged = run.side_excited[:, s]
+        loss = run.loss[:, s]
+        final = loss[judged & final_window]
         sides[side] = {
-            "loss_final": float(np.median(final)) if final else None,
-            "loss_max": max((getattr(e, f"{side}_loss") for e in judged), default=None),
-            "judged_share": len(judged) / len(trace),
-            "raw_loss_max": max(getattr(p.estimate, f"{side}_loss") for p in trace),
-            "excitation_final": twin.side_excitation()[side],
+            "loss_final": float(np.median(final)) if len(final) else None,
+            "loss_max": float(loss[judged].max()) if judged.any() else None,
+            "judged_share": int(judged.sum()) / len(loss),
+            "raw_loss_max": float(loss.max()),
+            "excitation_final": run.excitation_final[side],
         }
     return sides

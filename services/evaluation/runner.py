@@ -1,18 +1,18 @@
 """The campaign run as a fleet: commissioning (a hull learned per vessel), then every run
 simulated in batches with ``simulate_fleet`` and fed, a time step at a time, to one
 ``TwinGroup`` (otter model), each accepted fix turned into the wire FaultEstimate and judged by
-the aggregator's rule, as ``propwatch analyze`` does for one log.
+the aggregator's rule: ``services.analysis.batch.run_logs``, which ``propwatch analyze`` runs
+its logs through.
 
 Nothing here reads or writes files: ``run_campaign`` returns a ``RunRecord`` per run.
 """
 
-import math
 from collections import defaultdict
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.alerting.rule import AlertTracker, default_rules, judge_estimate
+from services.analysis.batch import LogColumns, run_logs
 from services.evaluation.campaign import (
     BASE_COURSE_DEG,
     CROSS_CURRENT_MPS,
@@ -29,11 +29,9 @@ from services.sim.scenarios import lawnmower_path, parse_fault, s_turn_path, str
 from services.sim.sea import SEA_STATES
 from services.sim.simulator import SimConfig, simulate_fleet
 from services.twin.calibration import calibrate
-from services.twin.estimate_message import fault_estimate
 from services.twin.otter_params import OtterParams
-from services.twin.twin import STATUSES, TwinConfig, TwinGroup
+from services.twin.twin import TwinConfig
 
-STEP_S = 0.2  # the merge step: the fastest receiver's period
 SURVEY_LEG_M = 200.0
 SURVEY_SPEED_FACTORS = (1.0, 0.8, 1.1)  # leg speed set-points, times the cell's speed
 COMMISSIONING_LEG_M = 150.0  # for 600 s of commissioning; shorter runs, shorter legs
@@ -153,88 +151,33 @@ def commission(campaign: Campaign, progress=None) -> list[Commissioned]:
     return out
 
 
-def _padded(logs: list[dict], name: str, fill: float) -> np.ndarray:
-    width = max(len(log["t_s"]) for log in logs) + 1
-    out = np.full((len(logs), width), fill)
-    for i, log in enumerate(logs):
-        out[i, : len(log[name])] = log[name]
-    return out
-
-
 def feed_fleet(
     runs: list[RunSpec], logs: list[dict], hulls: list[OtterParams], t0_s: list[float], twin: TwinConfig = OTTER
 ) -> list[RunRecord]:
-    """All runs' fixes through one TwinGroup, merged by time: at each step of STEP_S, every
-    vessel whose next fix falls in it (a vessel with two fixes in one step goes again in a
-    second call), each fix with the command the log carries."""
-    n = len(runs)
-    group = TwinGroup(twin, capacity=n)
-    slots = np.array([group.add(hull) for hull in hulls], dtype=np.intp)
-    names = [f"v{run.vessel}-r{run.index}" for run in runs]
-    trackers = [[AlertTracker(rule) for rule in default_rules()] for _ in runs]
-    transitions: list[list] = [[] for _ in runs]
-    T = _padded(logs, "t_s", math.inf)
-    cols = {name: _padded(logs, name, 0.0) for name in ("lat_deg", "lon_deg", "sog_mps", "cog_deg")}
-    rpm = np.stack([_padded(logs, "port_rpm_cmd", 0.0), _padded(logs, "stbd_rpm_cmd", 0.0)], axis=2)
-    est = np.full((n, T.shape[1], 2), np.nan)
-    rows = np.arange(n)
-    nxt = np.zeros(n, dtype=np.intp)
-    model = group.model
-    state_names = model.state_names
-    w = float(T[:, 0].min())
-    while True:
-        t_next = T[rows, nxt]
-        first = float(t_next.min())
-        if not math.isfinite(first):
-            break
-        if first >= w + STEP_S:
-            w += STEP_S * math.floor((first - w) / STEP_S)
-        sel = np.flatnonzero(t_next < w + STEP_S)
-        k = nxt[sel]
-        fed = group.feed(
-            slots[sel],
-            T[sel, k],
-            cols["lat_deg"][sel, k],
-            cols["lon_deg"][sel, k],
-            cols["sog_mps"][sel, k],
-            cols["cog_deg"][sel, k],
-            commands=(rpm[sel, k], np.ones(len(sel), bool)),
+    """All runs' fixes through one TwinGroup, merged by time (``services.analysis.batch``, as
+    ``propwatch analyze`` runs many logs), each fix with the command the log carries, every
+    estimate judged (the hull was learned beforehand, on the commissioning run)."""
+    columns = [
+        LogColumns(
+            *(log[name] for name in ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")),
+            rpm=np.stack([log["port_rpm_cmd"], log["stbd_rpm_cmd"]], axis=1),
         )
-        acc = sel[fed.accepted]
-        est[acc, nxt[acc]] = fed.loss
-        loss, loss_std = fed.loss.tolist(), fed.loss_std.tolist()
-        excited, excitation = fed.side_excited.tolist(), fed.side_excitation.tolist()
-        t_s, status, x = fed.t_s.tolist(), fed.status.tolist(), fed.x.tolist()
-        for j, i in enumerate(acc.tolist()):
-            estimate = fault_estimate(
-                names[i],
-                t_s[j],
-                model.name,
-                STATUSES[status[j]],
-                loss[j],
-                loss_std[j],
-                excited[j],
-                excitation[j],
-                judged=True,  # the hull was learned beforehand, on the commissioning run
-                state=dict(zip(state_names, x[j])),
-            )
-            for alert in judge_estimate(trackers[i], estimate):
-                transitions[i].append((alert.t_s - t0_s[i], alert.kind, alert.side, alert.level, alert.state))
-        nxt[sel] += 1
+        for log in logs
+    ]
+    names = [f"v{run.vessel}-r{run.index}" for run in runs]
+    fed = run_logs(twin, columns, hulls, names)
     records = []
-    for i, (run, log) in enumerate(zip(runs, logs)):
-        m = len(log["t_s"])
-        ok = np.isfinite(est[i, :m, 0])
+    for run, log, t0, done in zip(runs, logs, t0_s, fed):
         truth = np.stack([log["port_loss_true"], log["stbd_loss_true"]], axis=1)
         records.append(
             RunRecord(
                 spec=run,
-                transitions=transitions[i],
-                t_rel=log["t_s"][ok] - t0_s[i],
-                loss=est[i, :m][ok],
-                loss_true=truth[ok],
-                fixes=int(ok.sum()),
-                rejected=dict(group.rejections[slots[i]]),
+                transitions=[(a.t_s - t0, a.kind, a.side, a.level, a.state) for a in done.transitions],
+                t_rel=log["t_s"][done.k] - t0,
+                loss=done.loss,
+                loss_true=truth[done.k],
+                fixes=len(done.k),
+                rejected=dict(done.rejected),
             )
         )
     return records

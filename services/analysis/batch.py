@@ -1,0 +1,269 @@
+"""Many logs through one ``TwinGroup``, merged by time, each accepted fix judged by the alert
+rule: the fleet feeding that ``propwatch analyze`` (one log or many) and the evaluation
+campaign (``services/evaluation/runner.py``) share.
+
+Each log is a slot of the group with its own hull. ``merged_calls`` is the schedule: in steps
+of ``STEP_S`` of time *relative to each log's own start* (logs whose clocks differ by hours or
+days still batch; each twin only ever sees its own times), every log whose next fix falls in
+the step goes in one group call; a log with two fixes in a step goes again in a second call.
+A log's fixes always go in its own order, one a call, so what each twin computes does not
+depend on the others in the batch.
+
+``run_logs`` feeds the schedule and keeps, per log, the columns of every accepted fix and the
+alert transitions its estimates made (``fault_estimate`` then ``judge_estimate``, as the live
+aggregator judges; estimates that cannot move a tracker at rest are skipped, see
+``services.analysis.judging``). Nothing here reads or writes files.
+"""
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.messages import Alert
+from services.alerting.rule import AlertTracker, default_rules, judge_estimate
+from services.analysis.judging import at_rest, lowest_threshold, quiet
+from services.twin.estimate_message import fault_estimate
+from services.twin.otter_params import OtterParams
+from services.twin.thrust import SIDES
+from services.twin.twin import STATUSES, TwinConfig, TwinGroup
+
+STEP_S = 0.2  # the merge step: the fastest receiver's period
+
+
+@dataclass
+class LogColumns:
+    """One log as columns: the fixes, and for the otter model the command in force from each
+    fix on (``rpm``, (n, 2)) and the measured shaft speeds where the log has them
+    (``rpm_meas``, (n, 2), NaN where not; a row with one goes to ``TwinGroup.command`` first)."""
+
+    t_s: np.ndarray
+    lat_deg: np.ndarray
+    lon_deg: np.ndarray
+    sog_mps: np.ndarray
+    cog_deg: np.ndarray
+    rpm: np.ndarray | None = None
+    rpm_meas: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    @classmethod
+    def from_fixes(cls, fixes, commands: bool) -> "LogColumns":
+        """From records with t_s, lat_deg, lon_deg, sog_mps, cog_deg (and, with ``commands``,
+        port/stbd_rpm_cmd, and port/stbd_rpm_meas where they have them)."""
+        n = len(fixes)
+
+        def column(name, default=None):
+            return np.fromiter(
+                (math.nan if v is None else v for v in (getattr(f, name, default) for f in fixes)), float, n
+            )
+
+        cols = {name: column(name) for name in ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")}
+        if not commands:
+            return cls(**cols)
+        rpm = np.stack([column("port_rpm_cmd"), column("stbd_rpm_cmd")], axis=1)
+        meas = np.stack([column("port_rpm_meas"), column("stbd_rpm_meas")], axis=1)
+        return cls(**cols, rpm=rpm, rpm_meas=meas if np.isfinite(meas).any() else None)
+
+
+def merged_calls(times: list[np.ndarray], step_s: float = STEP_S):
+    """The merge schedule: per group call, (logs, k), the logs fed and the index of each one's
+    fix. Each log's fixes go in order; the merge key is the time since the log's first fix
+    (running max, so a clock that steps back, or a non-finite time, only goes in order)."""
+    if len(times) == 1:  # a fleet of one: its fixes in order, one a call
+        one = np.zeros(1, dtype=np.intp)
+        for k in range(len(times[0])):
+            yield one, np.array([k], dtype=np.intp)
+        return
+    lengths = np.array([len(t) for t in times], dtype=np.intp)
+    starts = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]]).astype(np.intp)
+    key = np.full(int(lengths.sum() + len(times)), math.inf)  # a sentinel after each log
+    for t, start, n in zip(times, starts, lengths):
+        if n:
+            t = np.asarray(t, dtype=float)
+            finite = t[np.isfinite(t)]
+            rel = t - (finite[0] if len(finite) else 0.0)
+            key[start : start + n] = np.maximum(np.fmax.accumulate(np.nan_to_num(rel, nan=-math.inf)), 0.0)
+    pos = starts.copy()
+    w = 0.0
+    while True:
+        t_next = key[pos]
+        first = float(t_next.min())
+        if not math.isfinite(first):
+            return
+        if first >= w + step_s:
+            w += step_s * math.floor((first - w) / step_s)
+            if first >= w + step_s:  # rounding: start the step at the fix
+                w = first
+        sel = np.flatnonzero(t_next < w + step_s)
+        yield sel, pos[sel] - starts[sel]
+        pos[sel] += 1
+
+
+@dataclass
+class LogRun:
+    """One log's run: per accepted fix (``k``, its index in the log, in feed order) the
+    estimate's columns, whether it was judged (``judged``; ``side_excited`` already includes
+    it), the alert transitions its estimates made, the twin's refusals and its excitation at
+    the end."""
+
+    vessel: str
+    k: np.ndarray
+    t_s: np.ndarray
+    status: np.ndarray  # codes into STATUSES
+    x: np.ndarray
+    loss: np.ndarray
+    loss_std: np.ndarray
+    side_excited: np.ndarray
+    side_excitation: np.ndarray
+    judged: np.ndarray
+    transitions: list[Alert] = field(default_factory=list)
+    rejected: Counter = field(default_factory=Counter)
+    excitation_final: dict = field(default_factory=dict)
+
+
+def run_logs(
+    config: TwinConfig,
+    logs: list[LogColumns],
+    hulls: list[OtterParams],
+    vessels: list[str],
+    judged_from_s: list[float] | None = None,
+    rules=None,
+    step_s: float = STEP_S,
+    progress=None,
+) -> list[LogRun]:
+    """All logs through one TwinGroup of ``config``'s model and tuning, merged by time
+    (``merged_calls``), each log with its hull; an estimate before its log's
+    ``judged_from_s`` (absolute time; None: all judged) is warming up and excites nothing.
+    ``progress(n)`` is told the fixes of each group call."""
+    n_logs = len(logs)
+    group = TwinGroup(config, capacity=max(1, n_logs))
+    slots = np.array([group.add(hull) for hull in hulls], dtype=np.intp)
+    model = group.model
+    otter = group.otter
+    lengths = np.array([len(log) for log in logs], dtype=np.intp)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.intp)
+    total = int(lengths.sum())
+
+    def flat(name):
+        return np.concatenate([getattr(log, name) for log in logs]) if total else np.zeros(0)
+
+    t_all, lat, lon, sog, cog = (flat(n) for n in ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg"))
+    rpm = np.concatenate([log.rpm for log in logs]) if otter and total else None
+    has_meas = otter and any(log.rpm_meas is not None for log in logs)
+    if has_meas:
+        meas = np.concatenate(
+            [log.rpm_meas if log.rpm_meas is not None else np.full((len(log), 2), np.nan) for log in logs]
+        )
+    from_s = np.full(n_logs, -math.inf) if judged_from_s is None else np.asarray(judged_from_s, dtype=float)
+    n_x = len(model.state_names)
+    out = {
+        "accepted": np.zeros(total, bool),
+        "t_s": np.zeros(total),
+        "status": np.zeros(total, np.int64),
+        "x": np.zeros((total, n_x)),
+        "loss": np.zeros((total, 2)),
+        "loss_std": np.zeros((total, 2)),
+        "side_excited": np.zeros((total, 2), bool),
+        "side_excitation": np.zeros((total, 2)),
+        "judged": np.zeros(total, bool),
+    }
+    rules = rules or default_rules()
+    trackers = [[AlertTracker(rule) for rule in rules] for _ in logs]
+    transitions: list[list[Alert]] = [[] for _ in logs]
+    rest = np.ones(n_logs, bool)
+    lowest = lowest_threshold(rules)
+    name = model.name
+    for sel, k in merged_calls([log.t_s for log in logs], step_s):
+        pos = starts[sel] + k
+        if has_meas:
+            m = meas[pos]
+            measured = np.isfinite(m).any(axis=1)
+            if measured.any():
+                reasons = group.command(slots[sel[measured]], t_all[pos[measured]], rpm[pos[measured]], m[measured])
+                refused = np.flatnonzero(measured)[[r is not None for r in reasons]]
+                if len(refused):  # a refused command: its fix does not go in (counted by the group)
+                    keep = np.ones(len(sel), bool)
+                    keep[refused] = False
+                    sel, pos = sel[keep], pos[keep]
+                    if not len(sel):
+                        continue
+        fed = group.feed(
+            slots[sel],
+            t_all[pos],
+            lat[pos],
+            lon[pos],
+            sog[pos],
+            cog[pos],
+            commands=(rpm[pos], np.ones(len(sel), bool)) if otter else None,
+        )
+        if progress is not None:
+            progress(len(sel))
+        acc = fed.accepted
+        if not len(acc):
+            continue
+        rows, p = sel[acc], pos[acc]
+        judged = fed.t_s >= from_s[rows]
+        excited = fed.side_excited & judged[:, None]
+        out["accepted"][p] = True
+        out["t_s"][p] = fed.t_s
+        out["status"][p] = fed.status
+        out["x"][p] = fed.x
+        out["loss"][p] = fed.loss
+        out["loss_std"][p] = fed.loss_std
+        out["side_excited"][p] = excited
+        out["side_excitation"][p] = fed.side_excitation
+        out["judged"][p] = judged
+        for j in np.flatnonzero(~quiet(rest[rows], fed.loss, lowest)).tolist():
+            i = int(rows[j])
+            estimate = fault_estimate(
+                vessels[i],
+                float(fed.t_s[j]),
+                name,
+                STATUSES[fed.status[j]],
+                fed.loss[j].tolist(),
+                fed.loss_std[j].tolist(),
+                excited[j].tolist(),
+                fed.side_excitation[j].tolist(),
+                judged=bool(judged[j]),
+            )
+            alerts = judge_estimate(trackers[i], estimate)
+            if alerts:
+                transitions[i] += alerts
+            rest[i] = at_rest(trackers[i])
+    level = group.side_excitation(group.bank.excitation[slots]) if n_logs else np.zeros((0, 2))
+    runs = []
+    for i, (start, n) in enumerate(zip(starts.tolist(), lengths.tolist())):
+        span = slice(start, start + n)
+        k = np.flatnonzero(out["accepted"][span])  # in log order, which is feed order
+        runs.append(
+            LogRun(
+                vessel=vessels[i],
+                k=k,
+                **{c: out[c][span][k] for c in ("t_s", "status", "x", "loss", "loss_std", "side_excited")},
+                side_excitation=out["side_excitation"][span][k],
+                judged=out["judged"][span][k],
+                transitions=transitions[i],
+                rejected=group.rejections[slots[i]],
+                excitation_final=dict(zip(SIDES, level[i].tolist())),
+            )
+        )
+    return runs
+
+
+def estimate_of(run: LogRun, j: int, model: str, **context):
+    """Accepted fix j of a run as the FaultEstimate that was judged (``context``: the state...)."""
+    return fault_estimate(
+        run.vessel,
+        float(run.t_s[j]),
+        model,
+        STATUSES[run.status[j]],
+        run.loss[j].tolist(),
+        run.loss_std[j].tolist(),
+        run.side_excited[j].tolist(),
+        run.side_excitation[j].tolist(),
+        judged=bool(run.judged[j]),
+        **context,
+    )
