@@ -6,11 +6,13 @@ import json
 import math
 import sys
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
 
-from services.analysis.analyze import TRACE_COLUMNS, analyze, choose_model
+from services.analysis.analyze import TRACE_COLUMNS, analyze_many
+from services.analysis.progress import Progress
 from services.logs import NoUsableFix, read_log
 from services.profile import VesselProfile, load_profile
 from services.sim.otter_plant import Current, OtterPlantParams
@@ -37,18 +39,25 @@ def add_parsers(sub) -> None:
     cal.add_argument("--out", required=True, help="hull TOML to write")
     cal.set_defaults(run=run_calibrate)
 
-    ana = sub.add_parser("analyze", help="run the twin over a log: losses, excitation and alerts")
-    ana.add_argument("log")
+    ana = sub.add_parser(
+        "analyze",
+        help="run the twin over logs: losses, excitation and alerts",
+        description="One log, or many (files and directories: every log file in a directory, sorted) run as one"
+        " batched fleet, one report per log. A progress bar goes to stderr when it is a terminal (not with --json).",
+    )
+    ana.add_argument("logs", nargs="+", metavar="LOG", help="log files or directories of logs")
     ana.add_argument("--model", choices=("auto", "kinematic", "otter"), default="auto")
     ana.add_argument("--params", help="hull TOML from `propwatch calibrate`")
     ana.add_argument("--profile", help="vessel profile TOML: thruster mapping and units (default: the Otter's)")
     ana.add_argument(
         "--learn", type=float, default=0.0, metavar="S", help="learn the hull from the first S s (declared healthy)"
     )
-    ana.add_argument("--vessel", help="vessel id for the report (default: the file name)")
-    ana.add_argument("--json", action="store_true", help="print one JSON object")
-    ana.add_argument("--trace", help="write every estimate to this CSV")
-    ana.add_argument("--rrd", help="write the track, every estimate and the alerts to this Rerun recording")
+    ana.add_argument("--vessel", help="vessel id for the report (default: the file name; a single log only)")
+    ana.add_argument("--json", action="store_true", help="print one JSON object per log, one a line (JSON Lines)")
+    ana.add_argument("--trace", help="write every estimate to this CSV (a single log only)")
+    ana.add_argument(
+        "--rrd", help="write the track, every estimate and the alerts to this Rerun recording (a single log only)"
+    )
     ana.set_defaults(run=run_analyze)
 
 
@@ -188,29 +197,104 @@ def run_calibrate(args) -> int:
     return 0
 
 
+# a directory's log files (read_log reads a rosbag2 directory, one with metadata.yaml, as a log)
+LOG_SUFFIXES = (".csv", ".nmea", ".log", ".tlog", ".bin", ".mcap", ".db3")
+
+
+def log_paths(paths) -> list[Path]:
+    """The logs named: files as given, each directory as the log files in it (LOG_SUFFIXES,
+    or rosbag2 directories), sorted; a rosbag2 directory named is one log."""
+    out = []
+    for path in map(Path, paths):
+        if not path.is_dir() or (path / "metadata.yaml").exists():
+            out.append(path)
+            continue
+        found = sorted(
+            p
+            for p in path.iterdir()
+            if not p.name.startswith(".")
+            and ((p.is_file() and p.suffix.lower() in LOG_SUFFIXES) or (p.is_dir() and (p / "metadata.yaml").exists()))
+        )
+        if not found:
+            raise ValueError(f"{path}: no log file in this directory ({', '.join(LOG_SUFFIXES)} or a ROS 2 bag)")
+        out += found
+    return out
+
+
+@dataclass
+class LogAnalysis:
+    """One log's reading and analysis: ``error`` says why there is no ``result``."""
+
+    path: Path
+    vessel: str
+    fixes: list | None = None
+    report: object = None
+    result: object = None
+    error: str | None = None
+
+
+def read_logs(paths, profile: VesselProfile, vessel: str | None = None) -> list[LogAnalysis]:
+    """Each log read (``vessel`` names a single log; else each its file name)."""
+    out = []
+    for path in paths:
+        log = LogAnalysis(Path(path), vessel or Path(path).stem)
+        try:
+            log.fixes, log.report = read_log(path, profile=profile)
+        except (NoUsableFix, OSError) as error:
+            log.error = str(error)
+        out.append(log)
+    return out
+
+
+def analyze_logs(logs: list[LogAnalysis], model: str, hull: OtterParams, learn_s: float, progress=None) -> None:
+    """The logs read as one batched fleet (``analyze_many``): each one's result, or its error."""
+    ready = [log for log in logs if log.error is None]
+    results = analyze_many([(log.vessel, log.fixes) for log in ready], model, hull, learn_s, progress=progress)
+    for log, result in zip(ready, results):
+        if isinstance(result, ValueError):
+            log.error = f"{log.path}: {result}"
+        else:
+            log.result = result
+
+
 def run_analyze(args) -> int:
     profile = load_profile(args.profile)
-    fixes, report = _read(args.log, profile)
-    if fixes is None:
-        return 2
+    paths = log_paths(args.logs)
+    single = len(paths) == 1
+    for flag in ("vessel", "trace", "rrd"):
+        if getattr(args, flag) and not single:
+            raise ValueError(f"--{flag} needs a single log, got {len(paths)}")
+    logs = read_logs(paths, profile, args.vessel)
     hull = _hull(args.params, default=profile.hull)
-    vessel = args.vessel or Path(args.log).stem
-    result = analyze(fixes, model=choose_model(fixes, args.model), hull=hull, learn_s=args.learn, vessel=vessel)
-    rejected = dict(Counter(report.rejected) + Counter(result.rejected))  # the reader's and the twin's
-    if args.trace:
-        with open(args.trace, "w", newline="") as f:
-            writer = csv.DictWriter(f, TRACE_COLUMNS)
-            writer.writeheader()
-            writer.writerows(point.row() for point in result.trace)
-    if args.rrd:
-        write_rrd(args.rrd, vessel, result)
-    if args.json:
-        out = result.to_json(vessel)
-        out["fixes"] = {"read": report.fixes, "used": result.fixes_used, "rejected": rejected}
-        print(json.dumps(out, default=_json_default))
-        return 0
-    _print_report(vessel, args.log, report, result, rejected)
-    return 0
+    progress = Progress(sum(len(log.fixes) for log in logs if log.fixes), enabled=None if not args.json else False)
+    try:
+        analyze_logs(logs, args.model, hull, args.learn, progress)
+    finally:
+        progress.close()
+    failed = 0
+    for n, log in enumerate(logs):
+        if log.error is not None:
+            print(f"propwatch: error: {log.error}", file=sys.stderr)
+            failed += 1
+            continue
+        result, report = log.result, log.report
+        rejected = dict(Counter(report.rejected) + Counter(result.rejected))  # the reader's and the twin's
+        if args.trace:
+            with open(args.trace, "w", newline="") as f:
+                writer = csv.DictWriter(f, TRACE_COLUMNS)
+                writer.writeheader()
+                writer.writerows(point.row() for point in result.trace)
+        if args.rrd:
+            write_rrd(args.rrd, log.vessel, result)
+        if args.json:
+            out = {"log": str(log.path), **result.to_json(log.vessel)}
+            out["fixes"] = {"read": report.fixes, "used": result.fixes_used, "rejected": rejected}
+            print(json.dumps(out, default=_json_default))
+            continue
+        if n:
+            print()
+        _print_report(log.vessel, log.path, report, result, rejected)
+    return 2 if failed else 0
 
 
 def write_rrd(path: str, vessel: str, result) -> None:
@@ -240,7 +324,7 @@ def _json_default(value):
 
 
 def _print_report(vessel, path, report, result, rejected: dict) -> None:
-    t0 = result.trace[0].estimate.t_s
+    t0 = result.t_first_s
     print(
         f"{vessel}: {path} ({report.format}), {result.duration_s:.0f} s, model {result.model}"
         f"{' (GNSS only: cannot see a fault on a steady leg)' if result.model == 'kinematic' else ''}"

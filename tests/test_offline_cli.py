@@ -91,8 +91,8 @@ def test_calibrate_then_analyze_with_the_learned_hull(logs):
     assert hull != OtterParams() and hull.m33_kgm2 > 0
     analyzed = propwatch("analyze", logs / "faulty.csv", "--params", logs / "hull.toml")
     assert analyzed.returncode == 0, analyzed.stderr
-    port = re.search(r"^port : loss ([+-]\d\.\d{3})", analyzed.stdout, re.M)
-    stbd = re.search(r"^stbd : loss ([+-]\d\.\d{3})", analyzed.stdout, re.M)
+    port = re.search(r"^port : judged loss ([+-]\d\.\d{3})", analyzed.stdout, re.M)
+    stbd = re.search(r"^stbd : judged loss ([+-]\d\.\d{3})", analyzed.stdout, re.M)
     assert port and abs(float(port[1]) - 0.30) <= 0.05, (
         analyzed.stdout
     )  # the 30 % fault, as tight as the twin's own tests
