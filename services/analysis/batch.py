@@ -16,6 +16,7 @@ aggregator judges; estimates that cannot move a tracker at rest are skipped, see
 """
 
 import math
+import operator
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -23,13 +24,14 @@ import numpy as np
 
 from schemas.messages import Alert
 from services.alerting.rule import AlertTracker, default_rules, judge_estimate
-from services.analysis.judging import at_rest, lowest_threshold, quiet
+from services.analysis.judging import at_rest, lowest_threshold, quiet, quiet_one
 from services.twin.estimate_message import fault_estimate
 from services.twin.otter_params import OtterParams
 from services.twin.thrust import SIDES
 from services.twin.twin import STATUSES, TwinConfig, TwinGroup
 
 STEP_S = 0.2  # the merge step: the fastest receiver's period
+FIX_FIELDS = ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")
 
 
 @dataclass
@@ -53,18 +55,22 @@ class LogColumns:
     def from_fixes(cls, fixes, commands: bool) -> "LogColumns":
         """From records with t_s, lat_deg, lon_deg, sog_mps, cog_deg (and, with ``commands``,
         port/stbd_rpm_cmd, and port/stbd_rpm_meas where they have them)."""
-        n = len(fixes)
+        fixes = list(fixes)
 
-        def column(name, default=None):
-            return np.fromiter(
-                (math.nan if v is None else v for v in (getattr(f, name, default) for f in fixes)), float, n
-            )
+        def columns(*names) -> np.ndarray:  # (n, len(names)), None as NaN
+            get = operator.attrgetter(*names)
+            try:
+                rows = [get(f) for f in fixes]
+            except AttributeError:  # records without the optional fields
+                rows = [tuple(getattr(f, name, None) for name in names) for f in fixes]
+            return np.array(rows, dtype=float).reshape(len(fixes), len(names))
 
-        cols = {name: column(name) for name in ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")}
+        fix = columns("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")
+        cols = {name: np.ascontiguousarray(fix[:, j]) for j, name in enumerate(FIX_FIELDS)}
         if not commands:
             return cls(**cols)
-        rpm = np.stack([column("port_rpm_cmd"), column("stbd_rpm_cmd")], axis=1)
-        meas = np.stack([column("port_rpm_meas"), column("stbd_rpm_meas")], axis=1)
+        rpm = columns("port_rpm_cmd", "stbd_rpm_cmd")
+        meas = columns("port_rpm_meas", "stbd_rpm_meas")
         return cls(**cols, rpm=rpm, rpm_meas=meas if np.isfinite(meas).any() else None)
 
 
@@ -174,65 +180,85 @@ def run_logs(
     trackers = [[AlertTracker(rule) for rule in rules] for _ in logs]
     transitions: list[list[Alert]] = [[] for _ in logs]
     rest = np.ones(n_logs, bool)
+    rest_one = True  # a fleet of one's rest[0], as a bool
     lowest = lowest_threshold(rules)
     name = model.name
-    for sel, k in merged_calls([log.t_s for log in logs], step_s):
-        pos = starts[sel] + k
+    accepted, t_out, status, x, loss, loss_std, side_excited, side_excitation, judged_out = out.values()
+    ones = np.ones(max(1, n_logs), bool)
+    if n_logs == 1:  # a fleet of one: its fixes in order, one a call, as slices (no gathering)
+        zero = np.zeros(1, dtype=np.intp)
+        schedule = ((zero, slice(k, k + 1)) for k in range(total))
+    else:
+        schedule = ((sel, starts[sel] + k) for sel, k in merged_calls([log.t_s for log in logs], step_s))
+    for sel, pos in schedule:
         if has_meas:
             m = meas[pos]
             measured = np.isfinite(m).any(axis=1)
             if measured.any():
-                reasons = group.command(slots[sel[measured]], t_all[pos[measured]], rpm[pos[measured]], m[measured])
-                refused = np.flatnonzero(measured)[[r is not None for r in reasons]]
+                at = np.flatnonzero(measured)
+                reasons = group.command(slots[sel[at]], t_all[pos][at], rpm[pos][at], m[at])
+                refused = at[[r is not None for r in reasons]]
                 if len(refused):  # a refused command: its fix does not go in (counted by the group)
                     keep = np.ones(len(sel), bool)
                     keep[refused] = False
-                    sel, pos = sel[keep], pos[keep]
-                    if not len(sel):
+                    if not keep.any():
                         continue
+                    sel, pos = sel[keep], _index(pos)[keep]
         fed = group.feed(
-            slots[sel],
+            slots if n_logs == 1 else slots[sel],
             t_all[pos],
             lat[pos],
             lon[pos],
             sog[pos],
             cog[pos],
-            commands=(rpm[pos], np.ones(len(sel), bool)) if otter else None,
+            commands=(rpm[pos], ones[: len(sel)]) if otter else None,
         )
         if progress is not None:
             progress(len(sel))
         acc = fed.accepted
-        if not len(acc):
-            continue
-        rows, p = sel[acc], pos[acc]
-        judged = fed.t_s >= from_s[rows]
+        if len(acc) < len(sel):  # some refused: only the accepted rows go on
+            if not len(acc):
+                continue
+            sel, pos = sel[acc], _index(pos)[acc]
+        judged = fed.t_s >= from_s[sel]
         excited = fed.side_excited & judged[:, None]
-        out["accepted"][p] = True
-        out["t_s"][p] = fed.t_s
-        out["status"][p] = fed.status
-        out["x"][p] = fed.x
-        out["loss"][p] = fed.loss
-        out["loss_std"][p] = fed.loss_std
-        out["side_excited"][p] = excited
-        out["side_excitation"][p] = fed.side_excitation
-        out["judged"][p] = judged
-        for j in np.flatnonzero(~quiet(rest[rows], fed.loss, lowest)).tolist():
-            i = int(rows[j])
+        accepted[pos] = True
+        t_out[pos] = fed.t_s
+        status[pos] = fed.status
+        x[pos] = fed.x
+        loss[pos] = fed.loss
+        loss_std[pos] = fed.loss_std
+        side_excited[pos] = excited
+        side_excitation[pos] = fed.side_excitation
+        judged_out[pos] = judged
+        if n_logs == 1:
+            port_loss, stbd_loss = fed.loss[0].tolist()
+            if quiet_one(rest_one, port_loss, stbd_loss, lowest):
+                continue
+            need = np.zeros(1, dtype=np.intp)
+        else:
+            need = np.flatnonzero(~quiet(rest[sel], fed.loss, lowest))
+            if not len(need):
+                continue
+        columns = (fed.t_s, fed.status, fed.loss, fed.loss_std, excited, fed.side_excitation, judged, sel)
+        t_l, status_l, loss_l, std_l, excited_l, excitation_l, judged_l, sel_l = (c.tolist() for c in columns)
+        for j in need.tolist():
+            i = sel_l[j]
             estimate = fault_estimate(
                 vessels[i],
-                float(fed.t_s[j]),
+                t_l[j],
                 name,
-                STATUSES[fed.status[j]],
-                fed.loss[j].tolist(),
-                fed.loss_std[j].tolist(),
-                excited[j].tolist(),
-                fed.side_excitation[j].tolist(),
-                judged=bool(judged[j]),
+                STATUSES[status_l[j]],
+                loss_l[j],
+                std_l[j],
+                excited_l[j],
+                excitation_l[j],
+                judged=judged_l[j],
             )
             alerts = judge_estimate(trackers[i], estimate)
             if alerts:
                 transitions[i] += alerts
-            rest[i] = at_rest(trackers[i])
+            rest[i] = rest_one = at_rest(trackers[i])
     level = group.side_excitation(group.bank.excitation[slots]) if n_logs else np.zeros((0, 2))
     runs = []
     for i, (start, n) in enumerate(zip(starts.tolist(), lengths.tolist())):
@@ -251,6 +277,10 @@ def run_logs(
             )
         )
     return runs
+
+
+def _index(pos) -> np.ndarray:
+    return np.arange(pos.start, pos.stop) if isinstance(pos, slice) else pos
 
 
 def estimate_of(run: LogRun, j: int, model: str, **context):
