@@ -62,10 +62,12 @@ def test_program_prints_the_traced_step_of_a_model(model_name, capsys):
         assert f"{i} {name}" in " ".join(legend) and f"x_{name}" in signature
     assert all(f"y_{name}" in signature for name in model.state_names[: model.n_measured])
     assert all(f"u_{name}" in signature for name in model.input_names) and signature.endswith(", dt):")
-    # the recursion's structure: Cholesky factors of Sig (m x m) and J = S^-1 (p x p), one cos
-    # and one sin of the course (f and F share them), the course wrapped in ytil and in xhat
+    # the recursion's structure: Cholesky factors of Sig (m x m) and J = S^-1 (p x p), the
+    # eigenvalues of the step's information and lambda^1/2 of this step's lambda (per 0.2 s at
+    # the twin's tuning; the default is per step, a folded number), one cos and one sin of the
+    # course (f and F share them), the course wrapped in ytil and in xhat
     m, p = model.n_measured, len(model.theta_names)
-    assert text.count("sqrt(") == m + p
+    assert text.count("sqrt(") == m + p + 2
     assert text.count("cos(x_course_rad)") == 1 and text.count("sin(x_course_rad)") == 1
     assert text.count("floor(") == 2
     returned = text[text.index("    return {") :]

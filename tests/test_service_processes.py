@@ -52,7 +52,7 @@ def test_operator_commands_and_a_clean_sigterm(router, tmp_path):
             "--source",
             "sim:",
             "--duration",
-            "600",
+            "300",
             "--fault",
             "port:0.3@30",
             "--speed",
@@ -66,7 +66,7 @@ def test_operator_commands_and_a_clean_sigterm(router, tmp_path):
             status = query_status(watch, 0.5)
             return status is not None and any(a.state == "firing" for v in status.vessels for a in v.alerts)
 
-        assert wait_for(fired, 25.0, 0.2)
+        assert wait_for(fired, 45.0, 0.2)  # the vessel simulates its 300 s voyage (batched code) first
         status = run("status", "--connect", router, "--json")
         assert status.returncode == 0 and any(
             a["state"] == "firing" for a in json.loads(status.stdout)["vessels"][0]["alerts"]

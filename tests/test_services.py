@@ -78,9 +78,15 @@ def collect(session, key, kind):
     return drain
 
 
-def vessel(net, name, duration_s, faults=(), seed=1, speed=0.0):
+def voyage(duration_s, faults=(), seed=1):
+    """A simulated vessel's messages (simulated here, before any vessel sails)."""
     config = SimConfig(straight_path(), duration_s=duration_s, faults=[parse_fault(f) for f in faults], seed=seed)
-    return net.start(run_vessel, name, open_source("sim:", config), speed=speed, linger=True)
+    return open_source("sim:", config)
+
+
+def vessel(net, name, duration_s, faults=(), seed=1, speed=0.0, messages=None):
+    messages = voyage(duration_s, faults, seed) if messages is None else messages
+    return net.start(run_vessel, name, messages, speed=speed, linger=True)
 
 
 def firing(alerts, vessel, kind="propeller_loss", side=None):
@@ -122,8 +128,11 @@ def test_a_port_fault_raises_exactly_one_port_alert_and_a_healthy_vessel_none(ne
     net.start(run_estimator, EstimatorCore("w1"))
     net.start(run_aggregator, AggregatorCore(Journal(str(tmp_path / "j.sqlite"))))
     assert shore_up(watch, ["w1"])
-    vessel(net, "faulty", 150.0, ["port:0.3@40"], seed=1)
-    vessel(net, "healthy", 150.0, seed=2)
+    # both voyages simulated before either sails: one sailing while the other is simulated would
+    # go quiet for longer than the link-lost time (and rightly raise link_lost)
+    faulty, healthy = voyage(150.0, ["port:0.3@40"], seed=1), voyage(150.0, seed=2)
+    vessel(net, "faulty", 150.0, messages=faulty)
+    vessel(net, "healthy", 150.0, messages=healthy)
     assert wait_for(lambda: firing(alerts(), "faulty"), 30.0)
     # both whole voyages judged (the faulty vessel can fire long before the healthy one is through)
     assert wait_for(lambda: all_judged(watch, health, faults, {"faulty": 150.0, "healthy": 150.0}), 60.0)

@@ -231,10 +231,14 @@ def _information_guard(info: list, lam, cfg: AekfConfig, xp) -> tuple[dict, list
     one = (l_max >= floor) * (1.0 - both)
     # v ~ (l_max - c, b) when a >= c, else (b, l_max - a): the better-conditioned of the two forms
     first = a >= c
-    w0 = xp.where(first, l_max - c, b)
-    w1 = xp.where(first, b, l_max - a)
-    norm2 = w0 * w0 + w1 * w1
-    inv = 1.0 / xp.where(norm2 > 0.0, norm2, 1.0)
+    v0 = xp.where(first, l_max - c, b)
+    v1 = xp.where(first, b, l_max - a)
+    # scaled to its larger entry first: through a pause the information decays towards the
+    # smallest floats, where v0^2 + v1^2 underflows and its inverse is inf (and a mask times inf NaN)
+    scale = xp.where(abs(v0) > abs(v1), abs(v0), abs(v1))
+    scale = xp.where(scale > 0.0, scale, 1.0)
+    w0, w1 = v0 / scale, v1 / scale
+    inv = 1.0 / xp.where(w0 * w0 + w1 * w1 > 0.0, w0 * w0 + w1 * w1, 1.0)
     w = (w0, w1)
     projector = [[both * (1.0 if i == j else 0.0) + one * w[i] * w[j] * inv for j in range(2)] for i in range(2)]
     det = a * c - b * b  # Schur complement a - b^2 / c; with c = 0 (then b = 0 too) it is a
