@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from services.alerting.quiet import quiet, quiet_one
 from services.alerting.rule import AlertTracker, default_rules, judge_estimate
 from services.analysis.batch import merged_calls
-from services.analysis.judging import quiet, quiet_one
 from services.analysis.progress import Progress
 from services.offline import analyze_logs, log_paths, read_logs
 from services.profile import load_profile

@@ -39,6 +39,7 @@ from schemas.keys import BadKey, parse_vessel_key
 from schemas.messages import Alert, FaultEstimate, FleetStatus, VesselHealth, VesselStatus
 from services.aggregator.journal import Journal
 from services.aggregator.outbox import Outbox
+from services.alerting.quiet import at_rest, lowest_threshold
 from services.alerting.rule import (
     LOSS_KINDS,
     AlertRule,
@@ -52,7 +53,6 @@ from services.burstlog import Refusals
 
 HDOP_DEGRADED = 5.0
 KEYS_REMEMBERED = 1 << 18  # parsed keys kept (4 a vessel): past it the memory starts over, never grows
-AT_REST = ("ok", "resolved")
 MESSAGES = {"fault": FaultEstimate, "health": VesselHealth}
 # the aggregator's own alerts: (kind, side, level)
 RESET = ("estimator_reset", None, "warning")
@@ -105,7 +105,7 @@ class AggregatorCore:
         self._step: list[tuple[Alert, float]] | None = None  # a step's transitions, journaled when it ends
         self._keys: dict[str, tuple[str, str]] = {}  # key -> (vessel, topic), for the keys that parsed
         # the lowest threshold of the loss rules: an estimate below it on every side moves no tracker at rest
-        self._lowest = min((r.threshold for r in self.rules if r.kind in LOSS_KINDS), default=0.0)
+        self._lowest = lowest_threshold(self.rules)
         for alert in self.active.values():
             self._restore(alert)
 
@@ -270,7 +270,7 @@ class AggregatorCore:
             # checks this against judge_estimate.
             return out
         out += [self._record(alert, wall_s) for alert in judge_estimate(view.loss, est, est.vessel in self.silenced)]
-        view.at_rest = all(t.state in AT_REST for t in view.loss)
+        view.at_rest = at_rest(view.loss)
         return out
 
     def on_health(self, health: VesselHealth, wall_s: float) -> list[Alert]:

@@ -12,7 +12,7 @@ depend on the others in the batch.
 ``run_logs`` feeds the schedule and keeps, per log, the columns of every accepted fix and the
 alert transitions its estimates made (``fault_estimate`` then ``judge_estimate``, as the live
 aggregator judges; estimates that cannot move a tracker at rest are skipped, see
-``services.analysis.judging``). Nothing here reads or writes files.
+``services.alerting.quiet``). Nothing here reads or writes files.
 """
 
 import math
@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.messages import Alert
+from services.alerting.quiet import at_rest, lowest_threshold, quiet, quiet_one
 from services.alerting.rule import AlertTracker, default_rules, judge_estimate
-from services.analysis.judging import at_rest, lowest_threshold, quiet, quiet_one
 from services.twin.estimate_message import fault_estimate
 from services.twin.otter_params import OtterParams
 from services.twin.thrust import SIDES

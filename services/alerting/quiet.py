@@ -1,4 +1,5 @@
-"""The aggregator's shortcut for the alert rule, as a pure helper for offline judging.
+"""When judging an estimate can change nothing: the alert rule's shortcut, for the aggregator
+and for offline judging.
 
 ``services/aggregator/core.py`` (``AggregatorCore.on_fault``) skips ``judge_estimate`` for a
 vessel whose loss trackers are all at rest (ok or resolved) when the estimate is below the
@@ -9,16 +10,13 @@ one-sided and common parts are not split yet, so ``quiet`` takes the per-side lo
 part of ``split_losses`` (both clip to [0, 1] first, then common = min, one-sided = side - common)
 is at most the larger clipped side loss, so a row below ``lowest`` there is below it on every
 part, and the aggregator's condition holds. It skips no row the aggregator would judge.
-
-This belongs beside the rule in ``services/alerting/rule.py`` (owned elsewhere); the aggregator's
-core could take it from there.
 """
 
 import numpy as np
 
 from services.alerting.rule import LOSS_KINDS, AlertRule
 
-AT_REST = ("ok", "resolved")  # as services/aggregator/core.py: a tracker there keeps no state
+AT_REST = ("ok", "resolved")  # a tracker in these keeps no state
 
 
 def lowest_threshold(rules: list[AlertRule]) -> float:
