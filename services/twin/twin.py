@@ -180,6 +180,10 @@ class TwinGroup:
         self.bank = AekfBank(MODELS[config.model](), config.tuning, capacity=capacity)
         self.model = self.bank.model
         self.otter = isinstance(self.model, OtterModel)
+        names = self.model.state_names
+        r = np.broadcast_to(np.asarray(self.config.tuning.r0, dtype=float), (self.bank.m,))
+        self._course_row = names.index("course_rad")
+        self._speed_var, self._course_var = float(r[names.index("speed_mps")]), float(r[self._course_row])
         self.rejections: list[Counter] = []  # per slot
         self.inputs, self.shafts = input_columns(), shaft_columns()
         self.cols = Columns(
@@ -285,7 +289,7 @@ class TwinGroup:
         )
         u = self._step_inputs(s, t, a, r, hull, None if inputs is None else (inputs[0][ok], inputs[1][ok]))
         r_extra = np.zeros((len(s), self.bank.m))
-        r_extra[:, self.model.state_names.index("course_rad")] = self._course_extra_var(sog_mps[ok], low_speed)
+        r_extra[:, self._course_row] = self._course_extra_var(sog_mps[ok], low_speed)
         if commands is not None:
             given = commands[1][ok]
             set_command(self.shafts, s[given], t[given], commands[0][ok][given], self._hull(s[given]))
@@ -298,7 +302,7 @@ class TwinGroup:
         cols.t_start[s] = np.where(started, t, cols.t_start[s])
         dt = t - cols.t_last[s]  # nan after no fix: only on a (re)start, which is not stepped
         cols.t_last[s] = t
-        return self._finish(reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started)
+        return self._finish(reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull)
 
     def _validate(self, slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands):
         """Code into FIX_REASONS per row (0: accepted). Checks each fix alone,
@@ -363,7 +367,7 @@ class TwinGroup:
         supplied = saturate(inputs[0], np.array([cfg.a_max_mps2, cfg.r_max_radps]))
         return np.where(inputs[1][:, None], supplied, u)
 
-    def _finish(self, reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started) -> FedFixes:
+    def _finish(self, reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull) -> FedFixes:
         """Step the fixes that continue a history and gather every accepted fix's estimate."""
         bank, cols, cfg = self.bank, self.cols, self.config
         status = np.zeros(len(s), np.int64)  # warming_up, also on a (re)start: nothing stepped
@@ -378,13 +382,14 @@ class TwinGroup:
             cols.fixes_since_start[ss[reset]], cols.t_start[ss[reset]] = 1, t[step][reset]
             warm = (cols.fixes_since_start[ss] >= cfg.warmup_fixes) & (t[step] - cols.t_start[ss] >= cfg.warmup_s)
             stepped = np.where(result.frozen | low_speed[step], 2, 1)
-            stepped = np.where(self._outside_hull(ss, bank.x[ss, 2]), 4, stepped)
+            outside = _outside_hull(hull.u_min_mps[step], hull.u_max_mps[step], bank.x[ss, 2])
+            stepped = np.where(outside, 4, stepped)
             status[step] = np.where(reset, 3, np.where(warm, stepped, 0))
         theta, std, level = bank.theta[s], bank.theta_std(s), bank.excitation[s]
         if self.otter:
             loss, loss_std, seen = theta, std, np.ones(theta.shape, bool)
         else:
-            loss, loss_std, seen = self._kinematic_losses(theta, std, u, bank.x[s, 2], self._hull(s))
+            loss, loss_std, seen = self._kinematic_losses(theta, std, u, bank.x[s, 2], hull)
         # judged once theta is pinned: the otter's theta is the propellers'; both sides of the
         # kinematic model rest on both of its directions (its loss_std, propagated through the
         # mapping, is small wherever the mapping ignores theta, which is no knowledge of it)
@@ -421,19 +426,9 @@ class TwinGroup:
         the velocity its SOG is the length of, so its error is about the SOG error over the speed
         (R's speed sigma / SOG, rad): above R's own course variance at speeds below ~3 m/s, and
         HELD_COURSE_VAR_RAD2 once the course is held."""
-        r = np.broadcast_to(np.asarray(self.config.tuning.r0, dtype=float), (self.bank.m,))
-        names = self.model.state_names
-        speed_var, course_var = r[names.index("speed_mps")], r[names.index("course_rad")]
         floor = max(self.config.inputs.min_speed_mps, 1e-3)
-        from_speed = np.maximum(speed_var / np.maximum(sog_mps, floor) ** 2 - course_var, 0.0)
+        from_speed = np.maximum(self._speed_var / np.maximum(sog_mps, floor) ** 2 - self._course_var, 0.0)
         return np.where(low_speed, HELD_COURSE_VAR_RAD2, from_speed)
-
-    def _outside_hull(self, slots, speed_mps) -> np.ndarray:
-        """Whether each vessel runs beyond the speeds its hull was learned at."""
-        hull = self._hull(slots)
-        return (speed_mps < hull.u_min_mps - HULL_SPEED_MARGIN_MPS) | (
-            speed_mps > hull.u_max_mps + HULL_SPEED_MARGIN_MPS
-        )
 
     @staticmethod
     def _kinematic_losses(theta, std, u, speed, hull):
@@ -463,6 +458,11 @@ FIX_REASONS = (
     "no_command",
 )
 COMMAND_REASONS = ("bad_command", "command_out_of_range", "command_time_ahead")
+
+
+def _outside_hull(u_min_mps, u_max_mps, speed_mps) -> np.ndarray:
+    """Whether each vessel runs beyond the speeds its hull was learned at."""
+    return (speed_mps < u_min_mps - HULL_SPEED_MARGIN_MPS) | (speed_mps > u_max_mps + HULL_SPEED_MARGIN_MPS)
 
 
 def _first_failing(*failed: np.ndarray) -> np.ndarray:
