@@ -382,7 +382,9 @@ class TwinGroup:
             cols.fixes_since_start[ss[reset]], cols.t_start[ss[reset]] = 1, t[step][reset]
             warm = (cols.fixes_since_start[ss] >= cfg.warmup_fixes) & (t[step] - cols.t_start[ss] >= cfg.warmup_s)
             stepped = np.where(result.frozen | low_speed[step], 2, 1)
-            outside = _outside_hull(hull.u_min_mps[step], hull.u_max_mps[step], bank.x[ss, 2])
+            # the measured SOG, as the range was learned on: a hull used far outside its range can
+            # drive the filter's speed state anywhere (seen: 0.6 m/s in the state at 1.5 m/s SOG)
+            outside = _outside_hull(hull.u_min_mps[step], hull.u_max_mps[step], y[step, 2])
             stepped = np.where(outside, 4, stepped)
             status[step] = np.where(reset, 3, np.where(warm, stepped, 0))
         theta, std, level = bank.theta[s], bank.theta_std(s), bank.excitation[s]
