@@ -26,11 +26,11 @@ from services.estimator.service import run_estimator
 from services.runtime import free_tcp_endpoint, setup_logging, zenoh_config
 from services.settings import AggregatorSettings
 from services.sim.scenarios import SCENARIOS, parse_fault
-from services.sim.simulator import SimConfig, simulate
+from services.sim.simulator import SimConfig, redated, simulate_fleet
 from services.twin.calibration import calibrate
 from services.twin.otter_params import params_to_toml
 from services.vessel.agent import run_vessel
-from services.vessel.sources import open_source
+from services.vessel.sources import from_log_columns, open_source
 
 FAULTS = {1: ["port:0.3@60"], 3: ["stbd:0.2@90"]}  # vessel index -> faults
 
@@ -60,7 +60,7 @@ def add_parser(sub) -> None:
     demo.set_defaults(run=run_demo)
 
 
-def fleet_configs(vessels: int, duration_s: float, t0_s: float) -> dict[str, SimConfig]:
+def fleet_configs(vessels: int, duration_s: float) -> dict[str, SimConfig]:
     configs = {}
     for i in range(vessels):
         scenario = "straight" if i % 2 == 0 else "s-turn"
@@ -69,15 +69,17 @@ def fleet_configs(vessels: int, duration_s: float, t0_s: float) -> dict[str, Sim
             SCENARIOS[scenario](course),
             duration_s=duration_s,
             faults=[parse_fault(f) for f in FAULTS.get(i, [])],
-            t0_s=t0_s,
+            t0_s=0.0,  # redated when the fleet sails
             seed=100 + i,
         )
     return configs
 
 
-def commission_hull(directory: Path) -> None:
-    """Learn the fleet's hull once from a healthy commissioning run; write default.toml."""
-    log = simulate(SimConfig(SCENARIOS["s-turn"](), duration_s=300.0, seed=99))
+COMMISSIONING = SimConfig(SCENARIOS["s-turn"](), duration_s=300.0, seed=99)  # a healthy run
+
+
+def commission_hull(directory: Path, log: dict) -> None:
+    """Learn the fleet's hull once from the commissioning run's log; write default.toml."""
     rows = zip(*(log[k] for k in ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg", "port_rpm_cmd", "stbd_rpm_cmd")))
     (directory / "default.toml").write_text(params_to_toml(calibrate(rows).params, "propwatch demo: commissioned hull"))
 
@@ -88,11 +90,21 @@ def run_demo(args) -> int:
     stop = threading.Event()
     with tempfile.TemporaryDirectory() as tmp:
         journal = args.journal or str(Path(tmp) / "alerts.sqlite")
-        commission_hull(Path(tmp))
+        configs = fleet_configs(args.vessels, args.duration)
+        faulty = ", ".join(f"otter-{i + 1} {'; '.join(FAULTS[i])}" for i in sorted(FAULTS) if i < args.vessels)
+        print(
+            f"propwatch demo: {args.vessels} vessels for {args.duration:g} s at {args.speed:g}x; "
+            f"faults: {faulty or 'none'}",
+            flush=True,
+        )
+        # one batched run, the commissioning with the fleet, before any clock starts: each vessel
+        # simulated in its own thread took the GIL in turns and sailed late
+        commissioning, *logs = simulate_fleet([COMMISSIONING, *configs.values()])
+        commission_hull(Path(tmp), commissioning)
         router = None if args.connect else zenoh.open(zenoh_config(mode="router", listen=[endpoint], connect=[]))
         sessions = [zenoh.open(zenoh_config(connect=[endpoint])) for _ in range(6)]
         try:
-            return _run(args, sessions, journal, HullStore(tmp), stop)
+            return _run(args, dict(zip(configs, logs)), sessions, journal, HullStore(tmp), stop)
         finally:
             stop.set()
             for session in sessions:
@@ -101,7 +113,7 @@ def run_demo(args) -> int:
                 router.close()
 
 
-def _run(args, sessions, journal, hulls, stop) -> int:
+def _run(args, logs, sessions, journal, hulls, stop) -> int:
     from services.tracer.service import recording, run_tracer  # rerun-sdk: seconds to import, so not for every command
 
     watch, estimator_a, estimator_b, aggregator, fleet, tracer = sessions
@@ -127,17 +139,11 @@ def _run(args, sessions, journal, hulls, stop) -> int:
         thread.start()
     time.sleep(1.0)  # the workers hear each other before the fleet sails
     t0 = time.time()
-    configs = fleet_configs(args.vessels, args.duration, t0)
-    faulty = ", ".join(f"otter-{i + 1} {'; '.join(FAULTS[i])}" for i in sorted(FAULTS) if i < args.vessels) or "none"
-    print(
-        f"propwatch demo: {args.vessels} vessels for {args.duration:g} s at {args.speed:g}x; faults: {faulty}",
-        flush=True,
-    )
-    finished = [threading.Event() for _ in configs]
+    finished = [threading.Event() for _ in logs]
     sail = _sail_via_mavlink if args.via == "mavlink" else _sail
     agents = [
-        threading.Thread(target=sail, args=(fleet, vessel, config, stop, args.speed, done), daemon=True)
-        for (vessel, config), done in zip(configs.items(), finished)
+        threading.Thread(target=sail, args=(fleet, vessel, redated(log, t0), stop, args.speed, done), daemon=True)
+        for (vessel, log), done in zip(logs.items(), finished)
     ]
     for agent in agents:
         agent.start()
@@ -164,18 +170,18 @@ def _run(args, sessions, journal, hulls, stop) -> int:
     return 0 if status else 1
 
 
-def _sail(session, vessel, config, stop, speed, done) -> None:
+def _sail(session, vessel, log, stop, speed, done) -> None:
     """A vessel that sends its run, says it is done, and stays alive until the demo ends."""
-    run_vessel(session, vessel, _then_set(open_source("sim:", config), done), stop, speed, linger=True)
+    run_vessel(session, vessel, _then_set(from_log_columns(log), done), stop, speed, linger=True)
 
 
-def _sail_via_mavlink(session, vessel, config, stop, speed, done) -> None:
+def _sail_via_mavlink(session, vessel, log, stop, speed, done) -> None:
     """A simulated ArduPilot boat sends its run as MAVLink over UDP, paced; its vessel agent reads
     it as from a real boat (mavlink:udpin:) and publishes what it decodes."""
     from services.vessel.autopilot_sim import rows_of, send_udp, telemetry  # pymavlink: only for this
 
     source = open_source("mavlink:udpin:127.0.0.1:0", stop=stop)
-    frames = telemetry(rows_of(simulate(config)))
+    frames = telemetry(rows_of(log))
 
     def autopilot():
         send_udp(frames, source.address, speed, stop)

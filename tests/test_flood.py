@@ -20,9 +20,9 @@ from services.estimator.core import EstimatorCore
 from services.estimator.service import run_estimator
 from services.runtime import free_tcp_endpoint
 from services.sim.scenarios import straight_path
-from services.sim.simulator import SimConfig
+from services.sim.simulator import SimConfig, redated, simulate
 from services.vessel.agent import run_vessel
-from services.vessel.sources import open_source
+from services.vessel.sources import from_log_columns
 from tests.test_deploy import new_pki
 from tests.test_reliability_links import Deployed, Loopback
 from tests.waiting import round_trip, shore_up, wait_for
@@ -101,10 +101,9 @@ def test_a_flood_from_one_vessel_leaves_the_other_estimated_on_time(setup, tmp_p
         health = timed(watch, all_vessels("health"), VesselHealth)
         # the estimator answers (its subscriptions are in the router), and so are the watch's
         assert shore_up(session(setup.shore("operator", endpoint)), ["w1"], aggregator=False) and round_trip(watch)
-        sim = SimConfig(straight_path(), duration_s=12.0, seed=1, t0_s=time.time())
-        sailing = run(
-            run_vessel, session(setup.vessel("calm", [endpoint])), "calm", open_source("sim:", sim), speed=1.0
-        )
+        log = simulate(SimConfig(straight_path(), duration_s=12.0, seed=1, t0_s=0.0))
+        calm = from_log_columns(redated(log, time.time()))  # dated from when it sails: latency is lateness
+        sailing = run(run_vessel, session(setup.vessel("calm", [endpoint])), "calm", calm, speed=1.0)
         assert wait_for(
             lambda: len([e for e, _ in estimates if e.vessel == "calm"]) >= 3, 10.0
         )  # the unflooded baseline

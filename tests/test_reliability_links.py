@@ -43,9 +43,9 @@ from services.estimator.core import EstimatorCore
 from services.estimator.service import run_estimator
 from services.runtime import free_tcp_endpoint, zenoh_config
 from services.sim.scenarios import straight_path
-from services.sim.simulator import SimConfig
+from services.sim.simulator import SimConfig, redated, simulate
 from services.vessel.agent import run_vessel
-from services.vessel.sources import open_source
+from services.vessel.sources import from_log_columns
 from tests.test_deploy import ZENOH, deploy_config, new_pki
 from tests.test_services import Net, collect
 from tests.waiting import round_trip, shore_up, wait_for
@@ -256,8 +256,9 @@ class LinkNet(Net):
         self, vessel: str, duration_s: float, speed: float = 1.0, buffer: int = 3000, seed: int = 1
     ) -> list[float]:
         """A vessel agent whose session lists every proxy; returns the list the t_s of its fixes
-        are appended to as the source hands them out (t0 = now, so at speed 1 a fix's t_s is
-        its send time)."""
+        are appended to as the source hands them out (simulated first, then dated from now, so
+        at speed 1 a fix's t_s is its send time)."""
+        log = simulate(SimConfig(straight_path(), duration_s=duration_s, seed=seed, t0_s=0.0))
         session = zenoh.open(self.setup.vessel(vessel, self.proxies))
         sent: list[float] = []
 
@@ -267,11 +268,10 @@ class LinkNet(Net):
                     sent.append(t_s)
                 yield t_s, message
 
-        sim = SimConfig(straight_path(), duration_s=duration_s, seed=seed, t0_s=time.time())
         stop = threading.Event()
         thread = threading.Thread(
             target=run_vessel,
-            args=(session, vessel, counted(open_source("sim:", sim)), stop),
+            args=(session, vessel, counted(from_log_columns(redated(log, time.time()))), stop),
             kwargs={"speed": speed, "linger": True, "buffer": buffer},
             daemon=True,
         )
@@ -415,7 +415,7 @@ def test_a_cut_longer_than_the_lease_loses_no_fix_and_raises_no_propeller_alert(
         f"\nlinks: {cut_s:.0f} s cut (lease {LEASE_MS / 1e3:.0f} s): {during - before} fixes sent during it,"
         " all stepped "
         f"{recovered_s:.2f} s after the link came back (the first live fix {first_live:.2f} s after it); "
-        f"no health for {gap:.1f} s"
+        f"no health for {gap:.1f} s; the last fix {last.link.latency_s:.2f} s from its receiver time to the worker"
     )
     assert during - before >= cut_s * 5 - 2 and recovered_s < 10.0
     assert cut_s - 1.0 < gap < cut_s + 5.0  # health shows the gap

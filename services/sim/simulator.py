@@ -23,7 +23,7 @@ from services.sim.sea import CHUNK_STEPS, SEA_STATES, Sea, SeaState
 from services.twin.geodesy import NedOrigin
 from services.twin.thrust import RPM_PER_RADPS
 
-__all__ = ["LOG_COLUMNS", "GnssModel", "SimConfig", "simulate", "simulate_fleet"]
+__all__ = ["LOG_COLUMNS", "GnssModel", "SimConfig", "redated", "simulate", "simulate_fleet"]
 
 LOG_COLUMNS = (
     "t_s",
@@ -159,3 +159,9 @@ def simulate_fleet(configs: list[SimConfig]) -> list[dict[str, np.ndarray]]:
 def simulate(config: SimConfig) -> dict[str, np.ndarray]:
     """Run one closed loop and return its GNSS log as columns (LOG_COLUMNS)."""
     return simulate_fleet([config])[0]
+
+
+def redated(log: dict[str, np.ndarray], by_s: float) -> dict[str, np.ndarray]:
+    """The same voyage with its receiver clock moved by ``by_s``: a run simulated ahead of time
+    and sailed live is dated from when it sails, not from when its simulation began."""
+    return {**log, "t_s": log["t_s"] + by_s}
