@@ -43,6 +43,7 @@ from typing import Literal
 
 import numpy as np
 
+from services.twin import compiled
 from services.twin.angles import wrap_pi
 from services.twin.models import Model
 from services.twin.straightline import (
@@ -115,6 +116,7 @@ class StepResult:
 
 
 SYMMETRIC = ("P", "J", "Q", "R")  # stored whole, traced from the upper triangle
+_RESULTS = ("innovation", "excited", "frozen", "finite")  # the step's outputs besides the state
 
 
 def recursion(model: Model, cfg: AekfConfig, state: dict, y: list, r_extra: list, u: list, dt, xp) -> dict:
@@ -270,9 +272,8 @@ class AekfBank:
     slot only, so a vessel can join, leave or restart without disturbing the others.
 
     All of a vessel's filter arrays and its hull (model parameters) are one column of a buffer
-    (entries x capacity), so each entry of every vessel is one contiguous row: the compiled
-    recursion runs a line per entry over all stepped vessels (``Program.vector``), or over one
-    vessel's floats (``Program.scalar``) when a single vessel steps. ``x``, ``P``, ``theta``,
+    (entries x capacity): the compiled recursion (services.twin.compiled) reads a stepping
+    vessel's column, runs the traced program on its floats and writes the column back. ``x``, ``P``, ``theta``,
     ``J``, ``Ups``, ``Q``, ``R``, ``excitation`` and ``hull`` are views into the buffer, shaped
     (capacity, ...).
     """
@@ -308,16 +309,17 @@ class AekfBank:
         for name, rows, shape in self._fields:
             setattr(self, name, self._buf[rows].T.reshape((self._buf.shape[1], *shape)))
 
-    _compiled: dict = {}  # (model type, config) -> (program, input rows, output rows, state outputs)
+    _compiled: dict = {}  # (model type, config) -> (program, input rows, output rows, state outputs, kernel)
 
     def _compile(self) -> None:
-        """Trace the recursion for this model and tuning into a straight-line program (once
-        per model and tuning: every TwinGroup has a bank)."""
+        """Trace the recursion for this model and tuning into a straight-line program and
+        compile it (once per model and tuning: every TwinGroup has a bank)."""
         key = (type(self.model), self.config)
         if key not in AekfBank._compiled:
-            AekfBank._compiled[key] = self._trace()
-        self.program, self._in_rows, self._out_rows, self._state = AekfBank._compiled[key]
-        self._outputs = self.program.outputs
+            program, in_rows, out_rows, state = self._trace()
+            source = compiled.kernel_source(program, in_rows, out_rows, state, _RESULTS, self.m, self.p)
+            AekfBank._compiled[key] = program, in_rows, out_rows, state, compiled.load(source)
+        self.program, self._in_rows, self._out_rows, self._state, self._kernel = AekfBank._compiled[key]
 
     def _trace(self) -> tuple:
         """The program; the buffer rows its state inputs come from; the buffer rows its written
@@ -420,83 +422,28 @@ class AekfBank:
 
     # --- the recursion ------------------------------------------------------------------
     def step(self, slots, y: np.ndarray, u: np.ndarray, dt_s: np.ndarray, r_extra=None) -> StepResult:
-        """One AEKF step for the vessels in ``slots`` with measurements y (k, m), inputs u (k, p)
-        and time since their last step dt (k,); ``r_extra`` (k, m) is variance these fixes add
-        to R's diagonal (0 when None)."""
-        slots = np.asarray(slots, dtype=np.intp).reshape(-1)
-        k = len(slots)
-        y = np.asarray(y, dtype=float).reshape(k, self.m)
-        u = np.asarray(u, dtype=float).reshape(k, self.p)
-        dt = np.asarray(dt_s, dtype=float).reshape(k)
-        extra = np.zeros((k, self.m)) if r_extra is None else np.asarray(r_extra, dtype=float).reshape(k, self.m)
-        if k == 1:
-            return self._step_one(int(slots[0]), y[0], extra[0], u[0], float(dt[0]))
-        return self._step_many(slots, y, extra, u, dt)
-
-    def _step_one(self, slot: int, y: np.ndarray, extra: np.ndarray, u: np.ndarray, dt: float) -> StepResult:
-        """One vessel on Python floats: a few hundred float operations, no numpy calls."""
-        args = self._buf[self._in_rows, slot].tolist() + y.tolist() + extra.tolist() + u.tolist() + [dt]
-        named = self._outputs
-        try:
-            out = self.program.scalar(*args)
-            finite = out[named["finite"]]
-        except (ArithmeticError, ValueError):  # floats raise where arrays give inf / NaN
-            out, finite = None, False
-        if finite:
-            self._buf[self._out_rows, slot] = out[self._state]
-            innovation, excited, frozen = out[named["innovation"]], out[named["excited"]], out[named["frozen"]]
-        else:
-            self.reset(slot, y)
-            innovation, excited, frozen = [np.nan] * self.m, [False] * self.p, True
-        flags = np.array([[*excited, frozen, not finite]], dtype=bool)  # one array, three views
-        p = self.p
-        return StepResult(
-            excited=flags[:, :p],
-            frozen=flags[:, p],
-            reset=flags[:, p + 1],
-            innovation=np.array([innovation], dtype=float),
-        )
-
-    def _step_many(self, slots, y: np.ndarray, extra: np.ndarray, u: np.ndarray, dt: np.ndarray) -> StepResult:
-        """All stepped vessels at once, a (k,) array per entry. Consecutive slots (a fleet
-        stepping together) are read and written in place; others are gathered and scattered,
-        only the entries the step reads and writes."""
-        k = len(slots)
-        consecutive = bool(np.all(np.diff(slots) == 1))
-        if consecutive:
-            block = self._buf[:, slots[0] : slots[0] + k]
-            state = [block[r] for r in self._in_rows]
-        else:
-            state = list(self._buf[self._in_rows[:, None], slots])
-        columns_in = (np.ascontiguousarray(a.T) for a in (y, extra, u))
-        args = state + [row for rows in columns_in for row in rows] + [dt]
-        with np.errstate(all="ignore"):  # a non-finite vessel is reset below
-            out = self.program.vector(*args)
-        named = self._outputs
-        if consecutive:
-            for row, value in zip(self._out_rows, out[self._state]):
-                block[row] = value
-        else:  # one scatter of the whole table, not one per entry
-            table = np.empty((len(self._out_rows), k))
-            for i, value in enumerate(out[self._state]):
-                table[i] = value
-            self._buf[self._out_rows[:, None], slots] = table
-        finite = np.broadcast_to(out[named["finite"]], (k,))
-        if not finite.all():
+        """One AEKF step for the vessels in ``slots`` (each once) with measurements y (k, m),
+        inputs u (k, p) and time since their last step dt (k,); ``r_extra`` (k, m) is variance
+        these fixes add to R's diagonal (0 when None). The compiled program reads and writes
+        each vessel's buffer column in place."""
+        slots = compiled.contiguous(np.reshape(slots, -1), np.intp)
+        k, m, p = len(slots), self.m, self.p
+        y = compiled.contiguous(np.reshape(y, (k, m)))
+        u = compiled.contiguous(np.reshape(u, (k, p)))
+        dt = compiled.contiguous(np.reshape(dt_s, k))
+        extra = np.zeros((k, m)) if r_extra is None else compiled.contiguous(np.reshape(r_extra, (k, m)))
+        out = np.empty((k, m + p + 2))  # innovation, excited, frozen, finite (_RESULTS)
+        self._kernel(self._buf, slots, y, extra, u, dt, out)
+        finite = out[:, m + p + 1] != 0.0
+        if not finite.all():  # a non-finite vessel starts again from its measurement, unjudged
             for i in np.flatnonzero(~finite):
                 self.reset(int(slots[i]), y[i])
-
-        def columns(values):  # (k, len) from rows, some of them folded to a number
-            table = np.empty((k, len(values)))
-            for j, value in enumerate(values):
-                table[:, j] = value
-            return table
-
+            out[~finite, :m], out[~finite, m : m + p], out[~finite, m + p] = np.nan, 0.0, 1.0
         return StepResult(
-            excited=columns(out[named["excited"]]).astype(bool),
-            frozen=np.broadcast_to(out[named["frozen"]], (k,)).astype(bool),
+            excited=out[:, m : m + p] != 0.0,
+            frozen=out[:, m + p] != 0.0,
             reset=~finite,
-            innovation=columns(out[named["innovation"]]),
+            innovation=out[:, :m],
         )
 
 
