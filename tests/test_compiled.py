@@ -101,5 +101,5 @@ def test_a_second_process_takes_the_compiled_step_from_the_cache(tmp_path):
 
     assert run() == 0  # compiled, and its source and machine code written
     sources = list((tmp_path / "kernels").glob("aekf_*.py"))
-    assert len(sources) == 1 and list((tmp_path / "kernels" / "__pycache__").glob("*.nbi"))
+    assert len(sources) == 1 and list(tmp_path.glob("numba-*/**/aekf_*.nbi"))  # numba's index of it
     assert run() == 1  # read back, not compiled again

@@ -3,14 +3,13 @@ import math
 import numpy as np
 import pytest
 
+from services.twin.angles import unwrap_next_rad, wrap_pi, wrap_pi_one
 from services.twin.inputs import (
     GnssInputEstimator,
     InputConfig,
     backward_difference_2,
     lowpass_step,
     saturate,
-    unwrap_next_rad,
-    wrap_pi,
 )
 
 # With tau this small exp(-dt/tau) underflows to 0, so the low-pass passes the raw value through.
@@ -67,6 +66,11 @@ def test_wrap_pi_dense_sweep_keeps_angle_modulo_two_pi():
     turns = (angles - wrap_pi(angles)) / (2.0 * np.pi)
 
     np.testing.assert_allclose(turns, np.round(turns), rtol=0.0, atol=1e-12)
+
+
+def test_wrap_pi_of_one_float_is_wrap_pi():
+    angles = np.concatenate([np.linspace(-20.0, 20.0, 4001), [np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 0.0]])
+    assert [wrap_pi_one(float(a)) for a in angles] == wrap_pi(angles).tolist()
 
 
 def test_wrap_pi_is_identity_inside_the_interval():

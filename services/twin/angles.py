@@ -1,8 +1,10 @@
 """Angles: wrapping and unwrapping, in radians (functions broadcast; ``xp`` as in
-services.twin.straightline, so the AEKF can trace them)."""
+services.twin.straightline, so the AEKF can trace them; ``wrap_pi_one`` is ``wrap_pi`` for a
+compiled loop's float, as ``unwrap_next_rad`` takes floats)."""
 
 import math
 
+import numba
 import numpy as np
 
 from services.twin.straightline import VECTOR
@@ -18,6 +20,14 @@ def wrap_pi(angle_rad, xp=VECTOR):
     return xp.where(wrapped <= -np.pi, np.pi, wrapped)
 
 
-def unwrap_next_rad(previous_rad, angle_rad, xp=VECTOR):
+@numba.njit(cache=True)
+def wrap_pi_one(angle_rad: float) -> float:
+    """``wrap_pi`` of one float, for compiled loops (numba): the same steps."""
+    wrapped = min(max(angle_rad + TAU * math.floor((np.pi - angle_rad) / TAU), -np.pi), np.pi)
+    return np.pi if wrapped <= -np.pi else wrapped
+
+
+@numba.njit(cache=True)
+def unwrap_next_rad(previous_rad: float, angle_rad: float) -> float:
     """The representative of ``angle_rad`` nearest to ``previous_rad`` (COG wraps at 360 deg)."""
-    return previous_rad + wrap_pi(angle_rad - previous_rad, xp)
+    return previous_rad + wrap_pi_one(angle_rad - previous_rad)

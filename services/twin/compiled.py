@@ -11,7 +11,10 @@ about a microsecond a vessel.
 
 Compiling a program takes seconds, so the generated source is written to a cache directory
 (``PROPWATCH_CACHE``, default ~/.cache/propwatch) under the hash of its text, and numba keeps
-the machine code beside it: a machine compiles each model and tuning once.
+the machine code beside it: a machine compiles each model and tuning once. The package's other
+compiled loops (shafts, inputs, angles) cache their machine code under the hash of the package's
+sources (``use_source_keyed_cache``): numba checks a function's own file, not the files of the
+functions it calls, so a change to one of those would otherwise run stale machine code.
 """
 
 import hashlib
@@ -63,6 +66,18 @@ def cache_dir() -> Path:
     return Path(os.environ.get("PROPWATCH_CACHE") or Path.home() / ".cache" / "propwatch")
 
 
+def use_source_keyed_cache() -> None:
+    """Point numba's cache at cache_dir()/numba-<hash of services/twin's sources>; before any
+    of the package's compiled functions is declared (services/twin/__init__.py)."""
+    digest = hashlib.sha256()
+    for source in sorted(Path(__file__).parent.glob("*.py")):
+        digest.update(source.read_bytes())
+    directory = _writable(cache_dir() / f"numba-{digest.hexdigest()[:16]}")
+    os.environ["NUMBA_CACHE_DIR"] = str(directory)
+    if "numba" in sys.modules:  # read at import: set it there too
+        sys.modules["numba"].config.CACHE_DIR = str(directory)
+
+
 def kernel_source(program: Program, in_rows, out_rows, state: slice, results: tuple[str, ...], m: int, p: int) -> str:
     """``step(buf, slots, y, r_extra, u, dt, out)``: for each i, vessel ``slots[i]``'s inputs
     are rows ``in_rows`` of its buffer column then y[i], r_extra[i], u[i], dt[i]; its outputs
@@ -90,11 +105,20 @@ def kernel_source(program: Program, in_rows, out_rows, state: slice, results: tu
     return _HEADER + "\n".join(head + [f"        {line}" for line in body]) + "\n"
 
 
+def _writable(directory: Path) -> Path:
+    """The directory, made; under the temp dir when it cannot be (a container's read-only home)."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        directory = Path(tempfile.gettempdir()) / f"propwatch-{directory.name}"
+        directory.mkdir(parents=True, exist_ok=True)
+    return directory
+
+
 def load(source: str):
     """The compiled ``step`` of a generated source: written once under its hash (atomically:
     several processes may start at once), imported, compiled or read from numba's cache."""
-    directory = cache_dir() / "kernels"
-    directory.mkdir(parents=True, exist_ok=True)
+    directory = _writable(cache_dir() / "kernels")
     name = f"aekf_{hashlib.sha256(source.encode()).hexdigest()[:20]}"
     path = directory / f"{name}.py"
     if not path.exists():

@@ -3,21 +3,23 @@
 When a vessel sends no propulsion commands, the kinematic model is driven by the surge
 acceleration a and the course rate r that the fixes themselves imply: a non-uniform
 second-order backward difference of speed and (unwrapped) course over the last three fixes,
-saturated, then smoothed by first-order low-pass filters. The functions broadcast over
-numpy arrays (``xp`` lets the AEKF trace the angle wrap); ``update_inputs`` steps the histories
-of many vessels, held as columns, at once, and ``GnssInputEstimator`` is one vessel's.
+saturated, then smoothed by first-order low-pass filters. The formulas take floats or numpy
+arrays; ``update_inputs`` steps the histories of many vessels, held as columns, in one compiled
+loop (numba), and ``GnssInputEstimator`` is one vessel's.
 """
 
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
-from services.twin.angles import unwrap_next_rad, wrap_pi
+from services.twin.angles import unwrap_next_rad, wrap_pi_one
 from services.twin.columns import Columns
 from services.twin.straightline import VECTOR
 
 
+@numba.njit(cache=True)
 def backward_difference_2(v_m, v_m1, v_m2, d1_s, d2_s):
     """Eqs 7-8: derivative at t_m from three samples with d1 = t_m - t_m-1, d2 = t_m-1 - t_m-2.
 
@@ -33,9 +35,10 @@ def saturate(value, limit, xp=VECTOR):
     return xp.clip(value, -limit, limit)
 
 
-def lowpass_step(y_prev, x, dt_s, tau_s, xp=VECTOR):
+@numba.njit(cache=True)
+def lowpass_step(y_prev, x, dt_s, tau_s):
     """Eqs 5-6, y' = (x - y) / tau, discretised exactly for x held over dt (zero-order hold)."""
-    return y_prev + (1.0 - xp.exp(-dt_s / tau_s)) * (x - y_prev)
+    return y_prev + (1.0 - np.exp(-dt_s / tau_s)) * (x - y_prev)
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,30 +88,79 @@ def input_columns(capacity: int = 1) -> Columns:
 def update_inputs(cols: Columns, rows: np.ndarray, t_s, sog_mps, cog_rad, cfg: InputConfig):
     """Add one fix to each of ``rows`` (distinct, each fix after its row's last) and return
     (a, r, course_rad, low_speed, restarted) per row, all arrays."""
-    n, t_last, course_last = cols.n[rows], cols.t[rows, 2], cols.course[rows, 2]
-    restarted = (n == 0) | (t_s - t_last > cfg.max_gap_s)
-    low_speed = sog_mps < cfg.min_speed_mps
-    # moving off a held course: it was never real, so differencing against it would invent a
-    # turn; the history restarts from this course, as after a gap
-    fresh = restarted | (cols.held[rows] & ~low_speed)
-    course = np.where(fresh, wrap_pi(cog_rad), np.where(low_speed, course_last, unwrap_next_rad(course_last, cog_rad)))
-    history = np.where((fresh & ~restarted)[:, None], course[:, None], cols.course[rows])
-    t = np.concatenate([cols.t[rows, 1:], t_s[:, None]], axis=1)
-    v = np.concatenate([cols.speed[rows, 1:], sog_mps[:, None]], axis=1)
-    c = np.concatenate([history[:, 1:], course[:, None]], axis=1)
-    n = np.where(restarted, 1, np.minimum(n + 1, 3))
-    a, r = np.where(restarted, 0.0, cols.a[rows]), np.where(restarted, 0.0, cols.r[rows])
-    with np.errstate(all="ignore"):  # rows with a shorter history compute garbage, unused
-        d1, d2 = t[:, 2] - t[:, 1], t[:, 1] - t[:, 0]
-        second = n == 3  # eqs 7-8 over three fixes, a first-order difference over two
-        a_c = np.where(second, backward_difference_2(v[:, 2], v[:, 1], v[:, 0], d1, d2), (v[:, 2] - v[:, 1]) / d1)
-        r_c = np.where(second, backward_difference_2(c[:, 2], c[:, 1], c[:, 0], d1, d2), (c[:, 2] - c[:, 1]) / d1)
-        a_f = lowpass_step(a, saturate(a_c, cfg.a_max_mps2), d1, cfg.tau_a_s)
-        r_f = lowpass_step(r, saturate(r_c, cfg.r_max_radps), d1, cfg.tau_r_s)
-    a, r = np.where(n >= 2, a_f, a), np.where(n >= 2, r_f, r)
-    cols.t[rows], cols.speed[rows], cols.course[rows] = t, v, c
-    cols.n[rows], cols.a[rows], cols.r[rows], cols.held[rows] = n, a, r, low_speed
+    k = len(rows)
+    a, r, course = np.empty(k), np.empty(k), np.empty(k)
+    low_speed, restarted = np.empty(k, bool), np.empty(k, bool)
+    floats = (np.ascontiguousarray(v, dtype=float) for v in (t_s, sog_mps, cog_rad))  # one numba signature
+    limits = (cfg.max_gap_s, cfg.min_speed_mps, cfg.a_max_mps2, cfg.r_max_radps, cfg.tau_a_s, cfg.tau_r_s)
+    _update_rows(
+        *(cols.t, cols.speed, cols.course, cols.n, cols.a, cols.r, cols.held),
+        np.ascontiguousarray(rows, dtype=np.intp),
+        *floats,
+        *limits,
+        *(a, r, course, low_speed, restarted),
+    )
     return a, r, course, low_speed, restarted
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _update_rows(
+    t,
+    speed,
+    course,
+    n,
+    a,
+    r,
+    held,
+    rows,
+    t_s,
+    sog,
+    cog,
+    max_gap_s,
+    min_speed,
+    a_max,
+    r_max,
+    tau_a,
+    tau_r,
+    a_out,
+    r_out,
+    course_out,
+    low_out,
+    restarted_out,
+):
+    """update_inputs' loop: each row's history shifts by one fix."""
+    for i in range(rows.shape[0]):
+        row = rows[i]
+        restarted = n[row] == 0 or t_s[i] - t[row, 2] > max_gap_s
+        low = sog[i] < min_speed
+        # moving off a held course: it was never real, so differencing against it would invent
+        # a turn; the history restarts from this course, as after a gap
+        fresh = restarted or (held[row] and not low)
+        if fresh:
+            c = wrap_pi_one(cog[i])
+        elif low:
+            c = course[row, 2]
+        else:
+            c = unwrap_next_rad(course[row, 2], cog[i])
+        if fresh and not restarted:
+            course[row, 0] = course[row, 1] = course[row, 2] = c
+        for j in range(2):
+            t[row, j], speed[row, j], course[row, j] = t[row, j + 1], speed[row, j + 1], course[row, j + 1]
+        t[row, 2], speed[row, 2], course[row, 2] = t_s[i], sog[i], c
+        n[row] = 1 if restarted else min(n[row] + 1, 3)
+        if restarted:
+            a[row], r[row] = 0.0, 0.0
+        elif n[row] >= 2:
+            d1, d2 = t[row, 2] - t[row, 1], t[row, 1] - t[row, 0]
+            if n[row] == 3:  # eqs 7-8 over three fixes, a first-order difference over two
+                a_c = backward_difference_2(speed[row, 2], speed[row, 1], speed[row, 0], d1, d2)
+                r_c = backward_difference_2(course[row, 2], course[row, 1], course[row, 0], d1, d2)
+            else:
+                a_c, r_c = (speed[row, 2] - speed[row, 1]) / d1, (course[row, 2] - course[row, 1]) / d1
+            a[row] = lowpass_step(a[row], min(max(a_c, -a_max), a_max), d1, tau_a)
+            r[row] = lowpass_step(r[row], min(max(r_c, -r_max), r_max), d1, tau_r)
+        held[row] = low
+        a_out[i], r_out[i], course_out[i], low_out[i], restarted_out[i] = a[row], r[row], c, low, restarted
 
 
 class GnssInputEstimator:

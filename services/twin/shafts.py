@@ -5,8 +5,10 @@ their first-order lag. Each filter step uses the mean thrust of the shafts since
 fix, integrated exactly under each command in force. Commands and fixes travel apart, so a
 message older than the shafts' clock moves nothing. State is one row per vessel (``Columns``);
 ``hull`` is any object whose k_fwd, k_rev, n_max_radps and shaft_tau_s are per-row arrays.
+The work per row is a compiled loop (numba): as numpy it was ~60 calls on small arrays a batch.
 """
 
+import numba
 import numpy as np
 
 from services.twin.columns import Columns
@@ -30,53 +32,90 @@ def shaft_columns(capacity: int = 1) -> Columns:
     )
 
 
-def advance(cols: Columns, rows: np.ndarray, t_s: np.ndarray, hull) -> None:
-    """Run the shafts of ``rows`` (distinct) under their command up to t_s, integrating the thrust."""
-    moves = cols.commanded[rows] & (t_s > cols.t[rows])
-    if not moves.any():
-        return
-    rows, t_s = rows[moves], t_s[moves]
-    dt = (t_s - cols.t[rows])[:, None]
-    k_fwd, k_rev, tau = (hull.k_fwd[moves, None], hull.k_rev[moves, None], hull.shaft_tau_s[moves, None])
+@numba.njit(cache=True, error_model="numpy")
+def _advance_row(n_cmd, speed, t, thrust_mean, thrust_time, row, t_s, k_fwd, k_rev, tau_s) -> None:
+    """Run one row's shafts (commanded, t_s after their clock) up to t_s, integrating the thrust."""
+    dt = t_s - t[row]
     # the lag integrated until the shafts have settled, the settled thrust after: a gap of any
     # length stays finite
-    lag_s = np.minimum(dt, SETTLED_TAUS * tau)
-    lag_thrust, cols.speed[rows] = mean_thrust_under_lag(cols.speed[rows], cols.n_cmd[rows], lag_s, tau, k_fwd, k_rev)
-    settled = thrust_n(cols.n_cmd[rows], k_fwd, k_rev)
-    thrust = settled + (lag_s / dt) * (lag_thrust - settled)
-    time_s = cols.thrust_time[rows][:, None] + dt  # inf only past 1e308 s: then the old mean holds
-    cols.thrust_mean[rows] += (dt / time_s) * (thrust - cols.thrust_mean[rows])
-    cols.thrust_time[rows] = time_s[:, 0]
-    cols.t[rows] = t_s
+    lag_s = min(dt, SETTLED_TAUS * tau_s)
+    time_s = thrust_time[row] + dt  # inf only past 1e308 s: then the old mean holds
+    for side in range(2):
+        lag_thrust, speed[row, side] = mean_thrust_under_lag(
+            speed[row, side], n_cmd[row, side], lag_s, tau_s, k_fwd, k_rev
+        )
+        settled = thrust_n(n_cmd[row, side], k_fwd, k_rev)
+        thrust = settled + (lag_s / dt) * (lag_thrust - settled)
+        thrust_mean[row, side] += (dt / time_s) * (thrust - thrust_mean[row, side])
+    thrust_time[row], t[row] = time_s, t_s
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _set_commands(
+    n_cmd, commanded, speed, t, thrust_mean, thrust_time, rows, t_s, rpm, rpm_meas, k_fwd, k_rev, n_max, tau_s
+):
+    for i in range(rows.shape[0]):
+        row = rows[i]
+        if not commanded[row]:  # the first command we hear of: take the shafts as settled on it
+            for side in range(2):
+                speed[row, side] = min(max(rpm[i, side] / RPM_PER_RADPS, -n_max[i]), n_max[i])
+            t[row] = t_s[i]
+        elif t_s[i] > t[row]:
+            _advance_row(n_cmd, speed, t, thrust_mean, thrust_time, row, t_s[i], k_fwd[i], k_rev[i], tau_s[i])
+        for side in range(2):
+            # a measured speed replaces the lag model's at that instant (an old one says nothing of now)
+            if np.isfinite(rpm_meas[i, side]) and t_s[i] >= t[row]:
+                speed[row, side] = min(max(rpm_meas[i, side] / RPM_PER_RADPS, -n_max[i]), n_max[i])
+            n_cmd[row, side] = min(max(rpm[i, side] / RPM_PER_RADPS, -n_max[i]), n_max[i])
+        commanded[row] = True
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _take_mean_thrust(n_cmd, commanded, speed, t, thrust_mean, thrust_time, rows, t_s, k_fwd, k_rev, tau_s, u):
+    for i in range(rows.shape[0]):
+        row = rows[i]
+        if commanded[row] and t_s[i] > t[row]:
+            _advance_row(n_cmd, speed, t, thrust_mean, thrust_time, row, t_s[i], k_fwd[i], k_rev[i], tau_s[i])
+        for side in range(2):
+            if thrust_time[row] > 0.0:
+                u[i, side] = thrust_mean[row, side]
+            else:
+                u[i, side] = thrust_n(speed[row, side], k_fwd[i], k_rev[i])
+            thrust_mean[row, side] = 0.0
+        thrust_time[row] = 0.0
+
+
+def _state(cols: Columns) -> tuple:
+    return cols.n_cmd, cols.commanded, cols.speed, cols.t, cols.thrust_mean, cols.thrust_time
+
+
+def _floats(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=float)  # one layout: numba compiles one signature
 
 
 def set_command(
     cols: Columns, rows: np.ndarray, t_s: np.ndarray, rpm: np.ndarray, hull, rpm_meas: np.ndarray | None = None
 ) -> None:
-    """Commands (port, stbd rpm), one per row, in force from t_s on. ``rpm_meas`` (NaN where
-    not measured): the shaft speeds the vessel measured at t_s, which replace the lag model's
-    at that instant; between measurements the lag carries them towards the command."""
-    n_max = hull.n_max_radps[:, None]
-    n_cmd = np.clip(rpm / RPM_PER_RADPS, -n_max, n_max)
-    first = ~cols.commanded[rows]  # the first command we hear of: take the shafts as settled on it
-    cols.speed[rows[first]], cols.t[rows[first]] = n_cmd[first], t_s[first]
-    advance(cols, rows, t_s, hull)
-    if rpm_meas is not None:
-        measured = np.isfinite(rpm_meas) & (t_s >= cols.t[rows])[:, None]  # an old measurement says nothing of now
-        cols.speed[rows] = np.where(
-            measured, np.clip(np.nan_to_num(rpm_meas) / RPM_PER_RADPS, -n_max, n_max), cols.speed[rows]
-        )
-    cols.n_cmd[rows], cols.commanded[rows] = n_cmd, True
+    """Commands (port, stbd rpm), one per row (distinct), in force from t_s on: the shafts
+    first run under the command they had up to t_s. ``rpm_meas`` (NaN where not measured):
+    the shaft speeds the vessel measured at t_s, which replace the lag model's at that
+    instant; between measurements the lag carries them towards the command."""
+    meas = np.full((len(rows), 2), np.nan) if rpm_meas is None else _floats(rpm_meas)
+    k_fwd, k_rev, n_max, tau = (_floats(v) for v in (hull.k_fwd, hull.k_rev, hull.n_max_radps, hull.shaft_tau_s))
+    _set_commands(*_state(cols), _rows(rows), _floats(t_s), _floats(rpm), meas, k_fwd, k_rev, n_max, tau)
 
 
 def take_mean_thrust(cols: Columns, rows: np.ndarray, t_s: np.ndarray, hull) -> np.ndarray:
     """u for the steps that end at t_s: the mean thrust (port, stbd) since each row's last fix
     (the thrust now when no time has passed on the shafts' clock); the integral starts over."""
-    advance(cols, rows, t_s, hull)
-    time_s, mean = cols.thrust_time[rows], cols.thrust_mean[rows]
-    now = thrust_n(cols.speed[rows], hull.k_fwd[:, None], hull.k_rev[:, None])
-    cols.thrust_mean[rows], cols.thrust_time[rows] = 0.0, 0.0
-    return np.where((time_s > 0.0)[:, None], mean, now)
+    u = np.empty((len(rows), 2))
+    k_fwd, k_rev, tau = (_floats(v) for v in (hull.k_fwd, hull.k_rev, hull.shaft_tau_s))
+    _take_mean_thrust(*_state(cols), _rows(rows), _floats(t_s), k_fwd, k_rev, tau, u)
+    return u
+
+
+def _rows(rows) -> np.ndarray:
+    return np.ascontiguousarray(rows, dtype=np.intp)
 
 
 def restart_clock(cols: Columns, rows: np.ndarray, t_s: np.ndarray) -> None:
