@@ -4,10 +4,12 @@
 
 Prints a JSON list, one object per model: batched_steps_per_s per fleet size (one bank stepping
 all V vessels each call), scattered_steps_per_s (V vessels on every other slot of a bank, so
-the step gathers and scatters), single_vessel_steps_per_s (the per-vessel fallback: 100 vessels
+the step gathers and scatters), single_vessel_steps_per_s (one vessel a call: 100 vessels
 in one bank, stepped one call each), twin_fixes_per_s (the per-vessel Twin facade:
 validation, geodesy, GNSS inputs or thrust, the filter and the estimate) and fleet_fixes_per_s
 per fleet size (the same work for V vessels a call of ``Fleet.feed``, as a worker runs it).
+Every figure is per second of this process's CPU (time.process_time), not of the wall clock;
+"load_average" says what else the machine ran.
 """
 
 import argparse
@@ -16,6 +18,7 @@ import os
 import platform
 import time
 
+import numba
 import numpy as np
 
 from services.twin.aekf import AekfBank
@@ -25,19 +28,20 @@ from services.twin.twin import Twin, TwinConfig
 
 
 def _rate(run_once, units_per_call: int, seconds: float) -> float:
-    """Calls run_once until `seconds` have passed (at least 3 calls); units per second."""
-    run_once()  # warm-up
-    calls, start = 0, time.perf_counter()
-    while calls < 3 or time.perf_counter() - start < seconds:
+    """Calls run_once for `seconds` of this process's CPU (at least 3 calls); units per CPU
+    second, so a figure holds on a busy machine (the twin runs on one thread)."""
+    run_once()  # warm-up: the compiled loops load from the cache (or compile) on first use
+    calls, start = 0, time.process_time()
+    while calls < 3 or time.process_time() - start < seconds:
         run_once()
         calls += 1
-    return units_per_call * calls / (time.perf_counter() - start)
+    return units_per_call * calls / (time.process_time() - start)
 
 
 def bench_bank(model_name: str, vessels: int, seconds: float, mode: str = "fleet") -> float:
     """mode: "fleet" steps all V vessels in one call; "scattered" steps V vessels that are every
     other slot of a bank of 2 V (a worker whose vessels' fixes do not all arrive together:
-    gathered and scattered); "one" steps them one call each (the per-vessel fallback)."""
+    gathered and scattered); "one" steps them one call each."""
     rng = np.random.default_rng(0)
     model = MODELS[model_name]()
     size = 2 * vessels if mode == "scattered" else vessels
@@ -116,7 +120,8 @@ def main() -> None:
                 "twin_fixes_per_s": round(bench_twin(name, args.seconds)),
                 "fleet_fixes_per_s": {str(v): round(bench_fleet(name, v, args.seconds)) for v in sizes},
                 "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()},"
-                f" numpy {np.__version__}",
+                f" numpy {np.__version__}, numba {numba.__version__}",
+                "load_average": round(os.getloadavg()[0], 2),
             }
         )
     print(json.dumps(results, indent=2))

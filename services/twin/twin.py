@@ -396,7 +396,8 @@ class TwinGroup:
         # kinematic model rest on both of its directions (its loss_std, propagated through the
         # mapping, is small wherever the mapping ignores theta, which is no knowledge of it)
         trusted = std <= cfg.trust_std
-        judged = np.isin(status, (1, 2, 4))[:, None] & (trusted if self.otter else trusted.all(axis=1)[:, None])
+        stepped = (status == 1) | (status == 2) | (status == 4)  # not np.isin: ~100x slower on a batch
+        judged = stepped[:, None] & (trusted if self.otter else trusted.all(axis=1)[:, None])
         return FedFixes(
             model=self.model,
             reason=reasons,
