@@ -4,23 +4,35 @@
         [--estimate-every-fix] [--publishers P] [--takeover kill|freeze] [--lease S] --json
 
 An in-process router; P publisher processes (spawn) emitting V vessels' PropulsionCommand and
-GnssFix at R Hz each, spread evenly over each period (t_s = wall time at put, seq counting up);
-N estimator worker processes running the real EstimatorCore + run_estimator; a measuring
-subscriber on fleet/*/fault in this process. Prints one JSON object:
+GnssFix at R Hz each, spread evenly over each period, encoded before the window and put on a
+schedule known in advance, in bursts (tools/loadgen.py: a fix's t_s is its planned put time,
+seq counting up); N estimator worker processes running the real EstimatorCore + run_estimator;
+a measuring subscriber on fleet/*/fault in this process. Prints one JSON object:
 
 - offered_fixes_per_s: fixes put per second over the publishing window;
 - processed_fixes_per_s: from the workers' own counters (their queryable propwatch/workers/<id>),
   over the same window; lost_fixes: fixes offered and never processed (each fix has a seq, so
   that is what their seq gaps plus the tail would count; lost_by_seq is the workers' own gap count);
-- latency_ms {p50, p99, max}: fix put -> receipt of the FaultEstimate that includes it (its t_s
-  is that fix's); with --estimate-every-fix every fix has one, otherwise one a vessel second;
+  processed_over_offered: the fixes processed by the time the publishers stopped, over those offered;
+- generator_cpu_s (user + system of the publisher processes over the window, Zenoh's threads
+  too), generator_cpu_us_per_message (a message: a command or a fix), generator_cores (CPU
+  seconds a second); generator_lag_ms {p50, p99, max}: each fix's put time behind its planned
+  time; generator_encode_cpu_s, what the encoding ahead cost before the window, and
+  generator_encoded_before_start_s, how early it was done (negative: late, and lag shows it);
+  generator_rss_mb: the largest publisher's peak RSS; router_process_cpu_s: this process's CPU
+  over the window (the router, the measuring subscriber, the stats queries);
+- latency_ms {p50, p99, max}: fix's planned put (its t_s) -> receipt of the FaultEstimate that
+  includes it (its t_s is that fix's; estimates_off_schedule counts those whose t_s is not a
+  planned time, 0); with --estimate-every-fix every fix has one, otherwise one a vessel second;
   latency_ms_steady: the same without each vessel's first estimate, which waits for the twins
   the worker starts at the same moment (~90 us each: 2 000 vessels stall a step ~0.2 s);
 - core_us_per_fix: the workers' logic alone, without Zenoh: the same messages fed to one
   EstimatorCore in this process, a whole round of the fleet a step (the best case for batching);
-- raw_zenoh_msgs_per_s: the same payloads, publishers unpaced, into the same number of
-  receiver processes that only count (the denominator); ratio_to_raw: processed fixes over the
-  raw fixes per second (each fix travels with one command in both);
+- raw_zenoh_msgs_per_s: the same encoded payloads, publishers unpaced, into the same number of
+  receiver processes that only count (the denominator); raw_offered_msgs_per_s: what those
+  publishers put; ratio_to_raw: processed fixes over the raw fixes per second (each fix travels
+  with one command in both);
+- load_average {start, end}: os.getloadavg(), what else the machine was running;
 - worker_cpu_s, rss_mb (per worker), rss_per_vessel_kb: resident growth from the idle worker;
   worker_cpu_us_per_fix: the workers' CPU (all their threads, Zenoh's too) per processed fix, so
   1e6 / it is what one worker would take on a core of its own (here the publishers, the router
@@ -32,25 +44,31 @@ subscriber on fleet/*/fault in this process. Prints one JSON object:
 """
 
 import argparse
+import dataclasses
 import json
 import math
 import multiprocessing
 import os
 import platform
+import resource
 import signal
+import sys
 import threading
 import time
+from pathlib import Path
 
+import numpy as np
 import zenoh
 
-from schemas.codec import JSON, MSGPACK, decode, encode
-from schemas.keys import WORKERS, all_vessels, vessel_key
-from schemas.messages import FaultEstimate, GnssFix, PropulsionCommand, WorkerStats
-from services.estimator.service import BATCH_S
-from services.runtime import drain, free_tcp_endpoint, zenoh_config
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's own packages, tools too
 
-COURSE_DEG, SPEED_MPS, RPM = 45.0, 1.5, 690.0  # a steady leg: nothing for the twin to refuse
-M_PER_DEG = 111_320.0
+from schemas.codec import JSON, MSGPACK, decode  # noqa: E402
+from schemas.keys import WORKERS, all_vessels, vessel_key  # noqa: E402
+from schemas.messages import FaultEstimate, WorkerStats  # noqa: E402
+from services.estimator.service import BATCH_S  # noqa: E402
+from services.runtime import drain, free_tcp_endpoint, zenoh_config  # noqa: E402
+from tools import loadgen  # noqa: E402
+
 DRAIN_S = 120.0  # after the publishers stop, how long the workers may take to catch up
 
 
@@ -66,15 +84,6 @@ def _vessels(count: int) -> list[str]:
     return [f"b{i:05d}" for i in range(count)]
 
 
-def _leg(first: int, count: int):
-    """Vessels first.. on their steady leg: start latitudes, and degrees of latitude and of
-    longitude (each vessel's) a second."""
-    lat0 = [60.0 + (first + i) * 1e-3 for i in range(count)]
-    dlat = SPEED_MPS * math.cos(math.radians(COURSE_DEG)) / M_PER_DEG
-    dlon = [SPEED_MPS * math.sin(math.radians(COURSE_DEG)) / (M_PER_DEG * math.cos(math.radians(lat))) for lat in lat0]
-    return lat0, dlat, dlon
-
-
 def measure_core(args, names, rounds: int = 6) -> float:
     """Microseconds a fix of the workers' logic alone: the same messages fed to one
     EstimatorCore in this process, no Zenoh, a round (a command and a fix of every vessel) per
@@ -82,87 +91,29 @@ def measure_core(args, names, rounds: int = 6) -> float:
     from services.estimator.core import EstimatorCore
 
     core = EstimatorCore("direct", publish_period_s=0.0 if args.estimate_every_fix else 1.0)
-    lat0, dlat, dlon = _leg(0, len(names))
-    keys = [(vessel_key(v, "propulsion"), vessel_key(v, "gnss")) for v in names]
-    spent, period = 0.0, 1.0 / args.rate if args.rate > 0 else 0.2
+    n, enc = len(names), args.encoding
+    plan = loadgen.Plan(0, n, args.rate if args.rate > 0 else 5.0, rounds, 1000.0, 0, enc)
+    course = loadgen.leg(0, n)
+    command_keys = [vessel_key(v, "propulsion") for v in names]
+    fix_keys = [vessel_key(v, "gnss") for v in names]
+    spent = 0.0
     for r in range(rounds):
-        t = 1000.0 + r * period
-        commands = [
-            (
-                kc,
-                encode(PropulsionCommand(t_s=t - 1e-3, port_rpm_cmd=RPM, stbd_rpm_cmd=RPM, seq=r), args.encoding),
-                args.encoding,
-            )
-            for kc, _ in keys
-        ]
-        fixes = [
-            (
-                kf,
-                encode(
-                    GnssFix(
-                        t_s=t,
-                        lat_deg=lat0[i] + dlat * r * period,
-                        lon_deg=10.0 + dlon[i] * r * period,
-                        sog_mps=SPEED_MPS,
-                        cog_deg=COURSE_DEG,
-                        seq=r,
-                    ),
-                    args.encoding,
-                ),
-                args.encoding,
-            )
-            for i, (_, kf) in enumerate(keys)
-        ]
+        commands, fixes = loadgen.encode_block(plan, r * n, (r + 1) * n, course)
+        t = plan.due((r + 1) * n - 1)
         start = time.perf_counter()
-        core.ingest_commands(commands, t)
-        core.ingest_fixes(fixes, t)
+        core.ingest_commands([(k, c, enc) for k, c in zip(command_keys, commands)], t)
+        core.ingest_fixes([(k, f, enc) for k, f in zip(fix_keys, fixes)], t)
         core.step(t)
         spent += (time.perf_counter() - start) if r else 0.0
-    return 1e6 * spent / ((rounds - 1) * len(names))
+    return 1e6 * spent / ((rounds - 1) * n)
 
 
-def publish(endpoint, lease_s, first, vessels, rate_hz, ready, go, duration_s, seq0, encoding, done) -> None:
-    """Each vessel puts a command then a fix every 1/rate_hz s, vessel i at phase i/len of the
-    period, from the wall time ``go`` brings; rate_hz 0: back to back, as fast as the process
-    can. Reports (fixes, seconds)."""
+def publish(endpoint, lease_s, names, ready, go, unpaced_s, done) -> None:
+    """One publisher process: its vessels' load on the Plan ``go`` brings, on schedule or
+    unpaced for unpaced_s (tools/loadgen.py); reports loadgen.generate's figures."""
     with zenoh.open(_config(endpoint, lease_s)) as session:
-        enc = zenoh.Encoding(encoding)
-        keys = [(zenoh.KeyExpr(vessel_key(v, "propulsion")), zenoh.KeyExpr(vessel_key(v, "gnss"))) for v in vessels]
         ready.set()
-        start_wall = go.get()
-        lat0, dlat, dlon = _leg(first, len(vessels))
-        slot_s = 1.0 / (rate_hz * len(vessels)) if rate_hz > 0 else 0.0
-        while time.time() < start_wall:
-            time.sleep(0.001)
-        end, sent, n = start_wall + duration_s, 0, len(vessels)
-        while True:
-            due = start_wall + sent * slot_s
-            now = time.time()
-            if now >= end:
-                break
-            if due > now + 0.001:
-                time.sleep(due - now)
-                continue
-            i, seq = sent % n, seq0 + sent // n
-            command, gnss = keys[i]
-            session.put(
-                command,
-                encode(PropulsionCommand(t_s=time.time(), port_rpm_cmd=RPM, stbd_rpm_cmd=RPM, seq=seq), encoding),
-                encoding=enc,
-            )
-            t = time.time()
-            age = t - start_wall
-            fix = GnssFix(
-                t_s=t,
-                lat_deg=lat0[i] + dlat * age,
-                lon_deg=10.0 + dlon[i] * age,
-                sog_mps=SPEED_MPS,
-                cog_deg=COURSE_DEG,
-                seq=seq,
-            )
-            session.put(gnss, encode(fix, encoding), encoding=enc)
-            sent += 1
-    done.put((sent, time.time() - start_wall))
+        done.put(loadgen.generate(session, names, go.get(), unpaced_s))
 
 
 def estimate(endpoint, lease_s, worker, publish_period_s, batch_s, stop) -> None:
@@ -201,6 +152,7 @@ class Watch:
         self.latency_s: list[float] = []
         self.steady_s: list[float] = []  # the same without each vessel's first estimate (its twin's start)
         self.by_fix: dict[tuple[str, int], set[str]] = {}  # (vessel, seq) -> workers that estimated it
+        self.fix_times: list[tuple[str, int, float]] = []  # (vessel, seq, t_s) of every estimate
         self.worker_of: dict[str, str] = {}  # vessel -> the worker of its latest estimate
         self.first_from: dict[tuple[str, str], float] = {}  # (vessel, worker) -> first receipt after mark
         self.mark = math.inf
@@ -225,6 +177,7 @@ class Watch:
                     self.worker_of[est.vessel] = est.worker
                     if est.seq is not None:
                         self.by_fix.setdefault((est.vessel, est.seq), set()).add(est.worker)
+                        self.fix_times.append((est.vessel, est.seq, est.t_s))
                     if now >= self.mark:
                         self.first_from.setdefault((est.vessel, est.worker), now)
 
@@ -264,34 +217,81 @@ def _percentiles_ms(values: list[float]) -> dict:
     return {"p50": pick(0.50), "p99": pick(0.99), "max": round(1000.0 * v[-1], 2)}
 
 
-def _start_publishers(ctx, endpoint, args, names, duration_s, rate_hz, seq0=0, lead_s=1.0):
-    """Publishers up and ready; they start together lead_s later. Returns (procs, done, start)."""
-    done, go = ctx.Queue(), ctx.Queue()
-    chunk = math.ceil(len(names) / args.publishers)
-    procs = []
-    for k in range(args.publishers):
-        part = names[k * chunk : (k + 1) * chunk]
-        if part:
-            ready = ctx.Event()
-            p = ctx.Process(
-                target=publish,
-                args=(endpoint, args.lease, k * chunk, part, rate_hz, ready, go, duration_s, seq0, args.encoding, done),
-            )
-            p.start()
-            procs.append((p, ready))
-    for _, ready in procs:
+def _start_publishers(ctx, endpoint, args, names, duration_s, rate_hz, seq0=0, lead_s=1.0, unpaced=False):
+    """Publishers up and ready; they start together lead_s after they are expected to have
+    encoded ahead (their Plans: _plans with t0 that start). Returns (procs, done, start)."""
+    done, layout, procs = ctx.Queue(), _plans(args, len(names), duration_s, rate_hz, 0.0, seq0), []
+    for plan in layout:
+        ready, go = ctx.Event(), ctx.Queue()
+        part = names[plan.first : plan.first + plan.vessels]
+        p = ctx.Process(
+            target=publish, args=(endpoint, args.lease, part, ready, go, duration_s if unpaced else None, done)
+        )
+        p.start()
+        procs.append((p, ready, go))
+    for _, ready, _ in procs:
         ready.wait(120)
-    start_wall = time.time() + lead_s
-    for _ in procs:
-        go.put(start_wall)
-    return [p for p, _ in procs], done, start_wall
+    start_wall = time.time() + lead_s + loadgen.encoding_lead_s(layout, os.cpu_count() or 1, unpaced)
+    for plan, (_, _, go) in zip(layout, procs):
+        go.put(dataclasses.replace(plan, t0=start_wall))
+    return [p for p, _, _ in procs], done, start_wall
+
+
+def _plans(args, vessels: int, duration_s: float, rate_hz: float, t0: float, seq0: int) -> list:
+    return loadgen.plans(vessels, args.publishers, rate_hz, duration_s, t0, seq0, args.encoding)
+
+
+def _join_reports(procs, done) -> list[dict]:
+    """Each publisher's loadgen.generate report."""
+    reports = [done.get(timeout=600) for _ in procs]
+    for p in procs:
+        p.join()
+    return reports
 
 
 def _join_publishers(procs, done) -> tuple[int, float]:
-    results = [done.get(timeout=600) for _ in procs]
-    for p in procs:
-        p.join()
-    return sum(r[0] for r in results), max(r[1] for r in results)
+    """(fixes sent, seconds) of all the publishers."""
+    reports = _join_reports(procs, done)
+    return sum(r["sent"] for r in reports), max(r["seconds"] for r in reports)
+
+
+def _lag_ms(lags_s: np.ndarray) -> dict:
+    if not len(lags_s):
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99, top = (round(1000.0 * float(x), 2) for x in (*np.percentile(lags_s, [50, 99]), lags_s.max()))
+    return {"p50": p50, "p99": p99, "max": top}
+
+
+def generator_figures(reports: list[dict]) -> dict:
+    """The publishers' own cost over the window, what they spent encoding before it, and how far
+    behind their schedule they put the fixes."""
+    cpu_s = sum(r["cpu_s"] for r in reports)
+    messages = 2 * sum(r["sent"] for r in reports)  # a command and a fix a scheduled slot
+    return {
+        "generator_cpu_s": round(cpu_s, 2),
+        "generator_cpu_us_per_message": round(1e6 * cpu_s / max(1, messages), 2),
+        "generator_cores": round(cpu_s / max(r["seconds"] for r in reports), 3),
+        "generator_lag_ms": _lag_ms(np.concatenate([r["lags_s"] for r in reports])),
+        "generator_encode_cpu_s": round(sum(r["encode_cpu_s"] for r in reports), 2),
+        "generator_encoded_before_start_s": round(min(r["encoded_before_t0_s"] for r in reports), 2),
+        "generator_rss_mb": round(max(r["rss_peak_mb"] for r in reports), 1),
+    }
+
+
+def off_schedule(estimates: list[tuple[str, int, float]], layout: list, names: list[str]) -> int:
+    """Estimates whose t_s is not the planned time of the fix they include (Plan.due, to the bit)."""
+    index = {v: i for i, v in enumerate(names)}
+    per_plan = layout[0].vessels
+    off = 0
+    for vessel, seq, t_s in estimates:
+        plan = layout[index[vessel] // per_plan]
+        off += t_s != plan.due(plan.message_of(index[vessel], seq))
+    return off
+
+
+def _process_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
 
 
 def _wait(predicate, timeout_s: float, poll_s: float = 0.2):
@@ -304,8 +304,9 @@ def _wait(predicate, timeout_s: float, poll_s: float = 0.2):
     return predicate()
 
 
-def measure_raw(ctx, endpoint, args, names) -> float:
-    """Messages per second the receivers take when the publishers put as fast as they can."""
+def measure_raw(ctx, endpoint, args, names) -> tuple[float, float]:
+    """Messages per second the receivers take when the publishers put the same encoded
+    messages as fast as they can, and the messages per second the publishers put."""
     stop, done, receivers = ctx.Event(), ctx.Queue(), []
     for _ in range(args.workers):
         ready = ctx.Event()
@@ -314,8 +315,8 @@ def measure_raw(ctx, endpoint, args, names) -> float:
         ready.wait(60)
         receivers.append(p)
     time.sleep(0.5)  # subscriptions reach the router
-    procs, pub_done, _ = _start_publishers(ctx, endpoint, args, names, min(args.duration, 5.0), rate_hz=0.0)
-    _join_publishers(procs, pub_done)
+    procs, pub_done, _ = _start_publishers(ctx, endpoint, args, names, min(args.duration, 5.0), args.rate, unpaced=True)
+    sent, seconds = _join_publishers(procs, pub_done)
     time.sleep(1.0)
     stop.set()
     counts = [done.get(timeout=60) for _ in receivers]
@@ -323,7 +324,7 @@ def measure_raw(ctx, endpoint, args, names) -> float:
         p.join()
     got = sum(c[0] for c in counts)
     spans = [c[2] - c[1] for c in counts if c[1] is not None and c[2] > c[1]]
-    return got / max(spans) if spans else 0.0
+    return (got / max(spans) if spans else 0.0), 2 * sent / seconds
 
 
 def run(args) -> dict:
@@ -342,10 +343,12 @@ def run(args) -> dict:
         "batch_ms": args.batch_ms,
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
+        "load_average": {"start": [round(x, 2) for x in os.getloadavg()]},
     }
     result["core_us_per_fix"] = round(measure_core(args, names), 1)
     with zenoh.open(_config(endpoint, args.lease, mode="router")), zenoh.open(_config(endpoint, args.lease)) as session:
-        result["raw_zenoh_msgs_per_s"] = round(measure_raw(ctx, endpoint, args, names))
+        raw, raw_offered = measure_raw(ctx, endpoint, args, names)
+        result["raw_zenoh_msgs_per_s"], result["raw_offered_msgs_per_s"] = round(raw), round(raw_offered)
         watch = Watch(session)
         stops = {f"w{k}": ctx.Event() for k in range(args.workers)}
         workers = {
@@ -360,8 +363,10 @@ def run(args) -> dict:
                 raise RuntimeError("the workers did not come up and see each other")
             procs, done, start_wall = _start_publishers(ctx, endpoint, args, names, args.duration, args.rate)
             time.sleep(max(0.0, start_wall - time.time()))
-            at_start = stats_of(session, len(workers))
-            offered, seconds = _join_publishers(procs, done)
+            at_start, cpu_at_start = stats_of(session, len(workers)), _process_cpu_s()
+            reports = _join_reports(procs, done)
+            offered, seconds = sum(r["sent"] for r in reports), max(r["seconds"] for r in reports)
+            result["router_process_cpu_s"] = round(_process_cpu_s() - cpu_at_start, 2)
             at_end = stats_of(session, len(workers))
             processed = lambda s: sum(x.fixes_processed for x in s.values())  # noqa: E731
             final, before, deadline = at_end, -1, time.monotonic() + DRAIN_S
@@ -373,6 +378,8 @@ def run(args) -> dict:
             result["offered_fixes"] = offered
             result["offered_fixes_per_s"] = round(offered / seconds, 1)
             result["processed_fixes_per_s"] = round((processed(at_end) - processed(at_start)) / span, 1)
+            result["processed_over_offered"] = round((processed(at_end) - processed(at_start)) / offered, 4)
+            result.update(generator_figures(reports))
             result["lost_fixes"] = offered - processed(final)
             result["lost_by_seq"] = sum(x.lost_by_seq for x in final.values())
             result["refused_fixes"] = sum(x.fixes_refused for x in final.values())
@@ -391,6 +398,8 @@ def run(args) -> dict:
                 result["latency_ms"] = _percentiles_ms(watch.latency_s)
                 result["latency_ms_steady"] = _percentiles_ms(watch.steady_s)
                 result["estimates"] = len(watch.latency_s)
+                layout = _plans(args, len(names), args.duration, args.rate, start_wall, 0)
+                result["estimates_off_schedule"] = off_schedule(watch.fix_times, layout, names)
                 result["duplicates"] = (
                     sum(len(ws) > 1 for ws in watch.by_fix.values()) if args.estimate_every_fix else None
                 )
@@ -408,6 +417,7 @@ def run(args) -> dict:
                 if p.is_alive():
                     p.kill()
             watch.close()
+    result["load_average"]["end"] = [round(x, 2) for x in os.getloadavg()]
     return result
 
 
@@ -454,6 +464,8 @@ def main() -> None:
     )
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     args = parser.parse_args()
+    if args.rate <= 0:
+        parser.error("--rate must be positive: it is the schedule")
     result = run(args)
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
 
