@@ -20,7 +20,8 @@ a measuring subscriber on fleet/*/fault in this process. Prints one JSON object:
   time; generator_encode_cpu_s, what the encoding ahead cost before the window, and
   generator_encoded_before_start_s, how early it was done (negative: late, and lag shows it);
   generator_rss_mb: the largest publisher's peak RSS; router_process_cpu_s: this process's CPU
-  over the window (the router, the measuring subscriber, the stats queries);
+  over the window (the router, the measuring subscriber, the stats queries); cpu_by_thread_s:
+  that window's CPU by thread name (Linux /proc) for the generator, this process and each worker;
 - latency_ms {p50, p99, max}: fix's planned put (its t_s) -> receipt of the FaultEstimate that
   includes it (its t_s is that fix's; estimates_off_schedule counts those whose t_s is not a
   planned time, 0); with --estimate-every-fix every fix has one, otherwise one a vessel second;
@@ -289,6 +290,21 @@ def off_schedule(estimates: list[tuple[str, int, float]], layout: list, names: l
     return off
 
 
+def _threads_cpu_s(workers: dict) -> dict[str, dict[str, float]]:
+    """Per thread name, the CPU seconds so far of this process (the router's) and each worker's."""
+    return {"router_process": loadgen.threads_cpu_s(), **{w: loadgen.threads_cpu_s(p.pid) for w, p in workers.items()}}
+
+
+def _cpu_by_thread(after: dict, before: dict, reports: list[dict]) -> dict[str, dict[str, float]]:
+    """Over the window, where the CPU went, thread by thread: the generator (its publishers
+    summed), this process, each worker."""
+    generator: dict[str, float] = {}
+    for report in reports:
+        for name, s in report["threads_cpu_s"].items():
+            generator[name] = round(generator.get(name, 0.0) + s, 2)
+    return {"generator": generator, **{who: loadgen.cpu_grown(after[who], before[who]) for who in after}}
+
+
 def _process_cpu_s() -> float:
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
@@ -364,9 +380,11 @@ def run(args) -> dict:
             procs, done, start_wall = _start_publishers(ctx, endpoint, args, names, args.duration, args.rate)
             time.sleep(max(0.0, start_wall - time.time()))
             at_start, cpu_at_start = stats_of(session, len(workers)), _process_cpu_s()
+            threads_at_start = _threads_cpu_s(workers)
             reports = _join_reports(procs, done)
             offered, seconds = sum(r["sent"] for r in reports), max(r["seconds"] for r in reports)
             result["router_process_cpu_s"] = round(_process_cpu_s() - cpu_at_start, 2)
+            result["cpu_by_thread_s"] = _cpu_by_thread(_threads_cpu_s(workers), threads_at_start, reports)
             at_end = stats_of(session, len(workers))
             processed = lambda s: sum(x.fixes_processed for x in s.values())  # noqa: E731
             final, before, deadline = at_end, -1, time.monotonic() + DRAIN_S

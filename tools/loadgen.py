@@ -21,7 +21,9 @@ but with eclipse-zenoh 1.10 each declaration costs more the more are declared (0
 500, 1-2.5 ms at 3 000, ~5 ms at 10 000): the 20 000 of 10 000 vessels would take minutes.
 """
 
+import glob
 import math
+import os
 import resource
 import time
 from collections import deque
@@ -140,6 +142,27 @@ def _cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+def threads_cpu_s(pid: int | str = "self") -> dict[str, float]:
+    """CPU seconds (user + system) of a process's threads, summed by thread name (Linux /proc):
+    Python's own ("python"), Zenoh's runtime ("rx-0", "tx-0", ...)."""
+    ticks, out = os.sysconf("SC_CLK_TCK"), {}
+    for path in glob.glob(f"/proc/{pid}/task/*/stat"):
+        try:
+            with open(path) as stat:
+                text = stat.read()
+        except OSError:  # the thread ended
+            continue
+        name, fields = text[text.index("(") + 1 : text.rindex(")")], text[text.rindex(")") + 2 :].split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
+    return out
+
+
+def cpu_grown(after: dict[str, float], before: dict[str, float]) -> dict[str, float]:
+    """Per thread name, the CPU seconds from ``before`` to ``after`` (those over 10 ms)."""
+    grown = {name: after[name] - before.get(name, 0.0) for name in after}
+    return {name: round(s, 2) for name, s in sorted(grown.items()) if s >= 0.01}
+
+
 def _rss_peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -220,16 +243,17 @@ class Sender:
 
 def generate(session: zenoh.Session, names: list[str], plan: Plan, unpaced_s: float | None = None) -> dict:
     """Encode ahead, wait for t0, send (on schedule, or unpaced for unpaced_s); the report:
-    messages sent, seconds from t0, the CPU of the encoding before t0 and of the window, the
-    peak RSS, and every fix's lag behind its schedule."""
+    messages sent, seconds from t0, the CPU of the encoding before t0 and of the window (and
+    the window's by thread), the peak RSS, and every fix's lag behind its schedule."""
     sender = Sender(session, names, plan)
     before = _cpu_s()
     sender.encode_until(plan.ahead(unpaced_s is not None))
     encode_cpu_s, encoded_at = _cpu_s() - before, time.time()
     time.sleep(max(0.0, plan.t0 - time.time()))
-    start_cpu = _cpu_s()
+    start_cpu, start_threads = _cpu_s(), threads_cpu_s()
     sent = sender.run_on_schedule() if unpaced_s is None else sender.run_unpaced(unpaced_s)
     return {
+        "threads_cpu_s": cpu_grown(threads_cpu_s(), start_threads),
         "sent": sent,
         "seconds": time.time() - plan.t0,
         "cpu_s": _cpu_s() - start_cpu,
