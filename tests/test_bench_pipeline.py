@@ -98,7 +98,11 @@ class Recorder:
         self.puts.append((str(key), payload, time.time()))
 
 
-def test_the_sender_puts_each_fix_in_order_not_before_its_time():
+# all encoded before t0; or 50 ahead in blocks of 16, topped up between the bursts
+@pytest.mark.parametrize("ahead, block", [(loadgen.AHEAD_FIXES, loadgen.BLOCK), (50, 16)])
+def test_the_sender_puts_each_fix_in_order_not_before_its_time(ahead, block, monkeypatch):
+    monkeypatch.setattr(loadgen, "AHEAD_FIXES", ahead)
+    monkeypatch.setattr(loadgen, "BLOCK", block)
     names = [f"v{i}" for i in range(40)]
     plan = loadgen.Plan(0, len(names), 20.0, 3, time.time() + 0.05, 0, JSON)
     session = Recorder()

@@ -93,7 +93,7 @@ def measure_core(args, names, rounds: int = 6) -> float:
 
     core = EstimatorCore("direct", publish_period_s=0.0 if args.estimate_every_fix else 1.0)
     n, enc = len(names), args.encoding
-    plan = loadgen.Plan(0, n, args.rate if args.rate > 0 else 5.0, rounds, 1000.0, 0, enc)
+    plan = loadgen.Plan(0, n, args.rate, rounds, 1000.0, 0, enc)
     course = loadgen.leg(0, n)
     command_keys = [vessel_key(v, "propulsion") for v in names]
     fix_keys = [vessel_key(v, "gnss") for v in names]

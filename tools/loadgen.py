@@ -9,12 +9,17 @@ behind schedule shows up as latency, as a real late sender would, and the lag it
 
 Encoding ahead: payloads are built in blocks of BLOCK messages (a command and a fix each) by
 msgspec in a tight loop, up to AHEAD_FIXES ahead of the send: a window of that many fixes or
-fewer is encoded whole before it starts, so during it the generator only puts. A longer one
-(tools/soak.py) encodes the next blocks in the idle time between bursts, a block at a time,
-so memory stays at AHEAD_FIXES' worth.
+fewer is encoded whole before it starts, so during it the generator only puts. That costs
+5.5 us a command and fix on an idle core (8 us with the machine loaded: 4 s for 500 000) and
+~235 bytes of RSS a pair. A longer window (tools/soak.py) encodes the next blocks in the idle
+time between bursts, a block at a time, so memory stays at AHEAD_FIXES' worth.
 
 Bursts: every BURST_S the sender puts everything whose time has come, one sleep a burst, not
-a message; a burst is late by at most BURST_S, which the lag shows.
+a message: on a core of its own a fix is late by at most BURST_S plus the burst; starved of
+CPU, by more, and the lag says how much.
+
+The put is what is left: the loop costs 0.35 us a message, Zenoh's put 4 us (idle) to 8 us (loaded)
+in the calling thread and ~1.5 us in its tx thread.
 
 Keys: ``session.put`` on KeyExprs made once. A declared Publisher puts in ~2 us against ~4 us,
 but with eclipse-zenoh 1.10 each declaration costs more the more are declared (0.26 ms at
@@ -41,7 +46,7 @@ M_PER_DEG = 111_320.0
 COMMAND_LEAD_S = 1e-3  # a command is in force from its t_s: just before its fix
 BURST_S = 0.002
 BLOCK = 256  # messages encoded at once: ~1 ms, the most a top-up can delay the next burst
-AHEAD_FIXES = 600_000  # ~200 MB of JSON payloads: a 10 s window at 50 000 fixes/s, whole
+AHEAD_FIXES = 600_000  # a 10 s window at 50 000 fixes/s whole: peak RSS 285 MB at 500 000, 168 MB at 3 000
 UNPACED_S = 1.0  # the unpaced sender cycles this much of the schedule
 
 
