@@ -15,12 +15,11 @@ import argparse
 import csv
 import json
 import os
-import platform
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+from machine import describe
 
 from services.offline import analyze_logs, read_logs
 from services.profile import load_profile
@@ -143,8 +142,7 @@ def main() -> None:
     print(
         json.dumps(
             {
-                "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()},"
-                f" numpy {np.__version__}",
+                **describe(),
                 "cases": cases,
             },
             indent=2,

@@ -68,7 +68,7 @@ from schemas.keys import WORKERS, all_vessels, vessel_key  # noqa: E402
 from schemas.messages import FaultEstimate, WorkerStats  # noqa: E402
 from services.estimator.service import BATCH_S  # noqa: E402
 from services.runtime import drain, free_tcp_endpoint, zenoh_config  # noqa: E402
-from tools import loadgen  # noqa: E402
+from tools import loadgen, machine  # noqa: E402
 
 DRAIN_S = 120.0  # after the publishers stop, how long the workers may take to catch up
 
@@ -359,6 +359,7 @@ def run(args) -> dict:
         "batch_ms": args.batch_ms,
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
+        "python_loop_ns": machine.python_loop_ns(),  # the machine's speed today (tools/machine.py)
         "load_average": {"start": [round(x, 2) for x in os.getloadavg()]},
     }
     result["core_us_per_fix"] = round(measure_core(args, names), 1)

@@ -9,17 +9,15 @@ in one bank, stepped one call each), twin_fixes_per_s (the per-vessel Twin facad
 validation, geodesy, GNSS inputs or thrust, the filter and the estimate) and fleet_fixes_per_s
 per fleet size (the same work for V vessels a call of ``Fleet.feed``, as a worker runs it).
 Every figure is per second of this process's CPU (time.process_time), not of the wall clock;
-"load_average" says what else the machine ran.
+the machine's description (tools/machine.py) gives its speed that day and its load.
 """
 
 import argparse
 import json
-import os
-import platform
 import time
 
-import numba
 import numpy as np
+from machine import describe
 
 from services.twin.aekf import AekfBank
 from services.twin.fleet import Fleet
@@ -119,9 +117,7 @@ def main() -> None:
                 "single_vessel_steps_per_s": round(bench_bank(name, 100, args.seconds, "one")),
                 "twin_fixes_per_s": round(bench_twin(name, args.seconds)),
                 "fleet_fixes_per_s": {str(v): round(bench_fleet(name, v, args.seconds)) for v in sizes},
-                "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()},"
-                f" numpy {np.__version__}, numba {numba.__version__}",
-                "load_average": round(os.getloadavg()[0], 2),
+                **describe(),
             }
         )
     print(json.dumps(results, indent=2))
