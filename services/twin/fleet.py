@@ -7,6 +7,7 @@ call, so two fixes of the same vessel in one batch run in order, one round after
 
 import numpy as np
 
+from services.twin.models import MODELS
 from services.twin.twin import FedFixes, Twin, TwinConfig, TwinGroup, group_key
 
 
@@ -72,3 +73,14 @@ class Fleet:
 def _pairs(port, stbd) -> np.ndarray:
     """(k, 2) floats from two columns, None as NaN."""
     return np.array([port, stbd], dtype=float).T
+
+
+def warm_up() -> None:
+    """Run a few fixes through a twin of each model, so that every compiled loop is loaded
+    (compiled, the first time on a machine: seconds) before a service takes live traffic."""
+    fleet, vessels = Fleet(), list(MODELS)
+    for model in vessels:
+        fleet.add(model, TwinConfig(model=model))
+    for k in range(4):
+        fleet.command(["otter"], [0.2 * k], [600.0], [600.0], [600.0], [None])
+        fleet.feed(vessels, [0.2 * k + 0.1] * 2, [63.0] * 2, [10.0] * 2, [1.5] * 2, [45.0] * 2)
