@@ -457,8 +457,8 @@ def program_source(model: Model, config: AekfConfig) -> str:
     legend = [
         f"The AEKF step of the {model.name} model (services.twin.aekf.recursion), traced into a",
         "straight-line program (services.twin.straightline): one scalar operation a line, the",
-        "structural zeros and ones of F, B and C folded away. AekfBank runs it over every vessel",
-        "that steps (each name then a (V,) array) or on one vessel's floats.",
+        "structural zeros and ones of F, B and C folded away. AekfBank runs it compiled",
+        "(services.twin.compiled): a loop over the vessels that step, each on its own floats.",
         f"Tuning: ordering={config.ordering}, lambda={config.lam}"
         f"{f' per {config.lam_dt_s} s' if config.lam_dt_s else ' per step'}, adapt={config.adapt}"
         f"{' (off)' if config.adapt == 1.0 else ''}, guard={'on' if config.guard else 'off'},"
