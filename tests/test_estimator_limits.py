@@ -6,7 +6,7 @@ from schemas.codec import JSON, VESSEL_MESSAGE_MAX_BYTES, encode
 from schemas.messages import FaultEstimate, GnssFix
 from services.estimator.budget import admit, full_budget
 from services.estimator.core import EstimatorCore, VesselLimits
-from services.twin.twin import CLOCK_RESTART_AFTER
+from services.twin.checks import CLOCK_RESTART_AFTER
 
 
 def fix_sample(vessel: str, t_s: float, seq: int) -> tuple[str, bytes, str]:

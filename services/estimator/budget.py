@@ -10,7 +10,7 @@ bound and a step's round cap (services/estimator/core.py): the others are steppe
 
 from dataclasses import dataclass
 
-from services.twin.twin import CLOCK_RESTART_AFTER
+from services.twin.checks import CLOCK_RESTART_AFTER
 
 
 @dataclass(slots=True)

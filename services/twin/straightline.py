@@ -276,6 +276,12 @@ class Program:
         self.scalar = self._bind(self.source, name, SCALAR)
         self.vector = self._bind("\n".join([head, *_freeing(kept, refs), tail]) + "\n", name, VECTOR)
 
+    def statements(self) -> tuple[tuple[str, ...], list[str], list[str]]:
+        """(the inputs' names, the kept lines as ``target = expression``, the outputs'
+        references): the program for another backend (services.twin.compiled)."""
+        lines = [f"{target} = {_expression(op, operands)}" for target, op, operands in self._kept]
+        return tuple(self._inputs), lines, list(self._refs)
+
     def render(self) -> str:
         """The same program for a reader: the inputs by name, and the outputs returned as a
         dict by name (when the traced function named them)."""

@@ -20,6 +20,7 @@ from typing import Literal
 import numpy as np
 
 from services.twin.aekf import AekfBank, AekfConfig
+from services.twin.checks import FIX_REASONS, MAX_RPM, fix_codes
 from services.twin.columns import Columns
 from services.twin.geodesy import NedOrigin, geodetic_to_ne_m
 from services.twin.inputs import InputConfig, input_columns, saturate, update_inputs
@@ -31,13 +32,7 @@ from services.twin.thrust import SIDES
 
 Status = Literal["warming_up", "ok", "no_excitation", "reset", "hull_out_of_range"]
 
-MAX_SOG_MPS = 30.0
-MAX_RPM = 3000.0  # a command beyond this is garbage, not a fast motor (the Otter saturates ~993)
-CLOCK_RESTART_AFTER = 25  # fixes in a row older than the last: the clock moved back, start over
 MAX_COMMAND_LEAD_S = 60.0  # a command dated further ahead of the newest fix is garbage
-# No receiver resolves time finer than this; closer fixes are one instant (and a gap near 1e-154
-# s would underflow the inputs' backward difference, which divides by the gap squared).
-MIN_FIX_GAP_S = 1e-6
 # A course held below the COG speed floor is no measurement: the fix adds this variance to the
 # course row (rad^2; an innovation is wrapped into (-pi, pi], so its weight is nil) rather than
 # dropping the row, which would change the program's shape per fix.
@@ -305,56 +300,27 @@ class TwinGroup:
         return self._finish(reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull)
 
     def _validate(self, slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands):
-        """Code into FIX_REASONS per row (0: accepted). Checks each fix alone,
-        then against its vessel's clock, then its command."""
-        with np.errstate(invalid="ignore"):
-            code = _first_failing(
-                ~(
-                    np.isfinite(t_s)
-                    & np.isfinite(lat_deg)
-                    & np.isfinite(lon_deg)
-                    & np.isfinite(sog_mps)
-                    & np.isfinite(cog_deg)
-                ),
-                np.abs(lat_deg) >= 90.0,  # no tangent frame at a pole (and no Otter sails there)
-                np.abs(lon_deg) > 180.0,
-                ~((sog_mps >= 0.0) & (sog_mps <= MAX_SOG_MPS)),
-                ~((cog_deg >= 0.0) & (cog_deg <= 360.0)),
-                np.zeros(len(slots), bool) if inputs is None else inputs[1] & ~np.isfinite(inputs[0]).all(axis=1),
-            )
-            clock = self._check_clock(slots, t_s, code == 0)
-            code = np.where(code == 0, clock, code)
-            given = np.zeros(len(slots), bool) if commands is None else commands[1]
-            rpm = np.zeros((len(slots), 2)) if commands is None else np.where(given[:, None], commands[0], 0.0)
-            command = _first_failing(
-                ~np.isfinite(rpm).all(axis=1),
-                np.abs(rpm).max(axis=1) > MAX_RPM,
-                (~given & ~self.shafts.commanded[slots]) if self.otter else np.zeros(len(slots), bool),
-            )
-        return np.where((code == 0) & (command > 0), command + FIX_REASONS.index("bad_command"), code)
-
-    def _check_clock(self, slots, t_s, checked) -> np.ndarray:
-        """Codes for the fixes that passed the checks alone (``checked``): a repeated or older
-        time is refused, but CLOCK_RESTART_AFTER older ones in a row restart the vessel's clock
-        (one bogus future fix, or a receiver clock reset, must not lock the vessel out)."""
+        """Code into FIX_REASONS per row (0: accepted; services.twin.checks). A fix that
+        restarts its vessel's clock restarts its inputs and shafts too; the filter restarts
+        its state on it, and what it learned of the faults stays."""
+        k = len(slots)
+        no = np.zeros(k, bool)
+        fix = np.stack([t_s, lat_deg, lon_deg, sog_mps, cog_deg], axis=1)
+        codes, restart = np.empty(k, np.int64), np.empty(k, bool)
+        given_inputs, values = (no, fix[:, :2]) if inputs is None else (inputs[1], np.asarray(inputs[0], dtype=float))
+        given, rpm = (no, fix[:, :2]) if commands is None else (commands[1], np.asarray(commands[0], dtype=float))
         cols = self.cols
-        gap = t_s - cols.t_last[slots]  # nan before a vessel's first fix: no check fails
-        repeated = checked & (gap >= 0.0) & (gap < MIN_FIX_GAP_S)
-        behind = checked & (gap < 0.0)
-        cols.behind[slots[behind]] += 1
-        restart = behind & (cols.behind[slots] >= CLOCK_RESTART_AFTER)
-        passed = checked & ~repeated & (~behind | restart)
-        cols.behind[slots[passed]] = 0
+        fix_codes(
+            *(_intp(slots), fix, _c(given_inputs), _c(values), _c(given), _c(rpm), self.otter),
+            *(self.shafts.commanded, cols.t_last, cols.behind, codes, restart),
+        )
         if restart.any():
             s = slots[restart]
             cols.clock_restarts[s] += 1  # an event, not a refusal: this fix is taken
-            self.inputs.clear(s)  # inputs and shafts start over; the filter restarts its state
-            cols.t_last[s] = np.nan  # on this fix, and what it learned of the faults stays
+            self.inputs.clear(s)
+            cols.t_last[s] = np.nan
             restart_clock(self.shafts, s, t_s[restart])
-        code = np.zeros(len(slots), np.int64)
-        code[repeated] = FIX_REASONS.index("repeated_timestamp") + 1
-        code[behind & ~restart] = FIX_REASONS.index("out_of_order") + 1
-        return code
+        return codes
 
     def _step_inputs(self, slots, t_s, a, r, hull, inputs) -> np.ndarray:
         """u for the steps that end at these fixes."""
@@ -447,25 +413,20 @@ class TwinGroup:
         return loss, np.sqrt(spread_a**2 + spread_r**2), seen  # first-order propagation of theta's 1-sigma
 
 
-FIX_REASONS = (
-    "non_finite",
-    "lat_out_of_range",
-    "lon_out_of_range",
-    "sog_out_of_range",
-    "cog_out_of_range",
-    "bad_inputs",
-    "repeated_timestamp",
-    "out_of_order",
-    "bad_command",
-    "command_out_of_range",
-    "no_command",
-)
 COMMAND_REASONS = ("bad_command", "command_out_of_range", "command_time_ahead")
 
 
 def _outside_hull(u_min_mps, u_max_mps, speed_mps) -> np.ndarray:
     """Whether each vessel runs beyond the speeds its hull was learned at."""
     return (speed_mps < u_min_mps - HULL_SPEED_MARGIN_MPS) | (speed_mps > u_max_mps + HULL_SPEED_MARGIN_MPS)
+
+
+def _intp(rows) -> np.ndarray:
+    return np.ascontiguousarray(rows, dtype=np.intp)
+
+
+def _c(a) -> np.ndarray:
+    return np.ascontiguousarray(a)  # one array layout: numba compiles one signature
 
 
 def _first_failing(*failed: np.ndarray) -> np.ndarray:
