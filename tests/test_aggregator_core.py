@@ -98,13 +98,13 @@ def test_stale_suspends_a_firing_alert_holds_back_new_ones_and_they_fire_on_retu
     ]
     assert states(core.tick(1032.0)) == [("link_lost", None, "critical", "firing")]
     back = core.on_fix_arrival("v1", 1040.0)
-    assert states(back) == [
-        ("link_lost", None, "warning", "resolved"),
-        ("link_lost", None, "critical", "resolved"),
+    assert states(back) == [  # resumed first: under an inhibiting link_lost, never active and stale
         ("propeller_loss", "stbd", "warning", "firing"),
         ("propulsion_efficiency", None, "warning", "firing"),
+        ("link_lost", None, "warning", "resolved"),
+        ("link_lost", None, "critical", "resolved"),
     ]
-    assert back[2].since_s == 12.0  # the alert that was held back, with its own start
+    assert back[0].since_s == 12.0  # the alert that was held back, with its own start
 
 
 def test_a_vanished_liveliness_token_is_stale_at_once(journal):

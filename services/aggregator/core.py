@@ -361,15 +361,17 @@ class AggregatorCore:
         view.stale = False
         t = self._vessel_t(view)
         out = []
+        # the suspended alerts resume before the link alerts resolve: a receiver that inhibits
+        # them under link_lost (Alertmanager) then never shows one active and still stale
+        for aid, tracker in view.trackers.items():
+            if tracker.state == "firing" and self.active.get(aid) and self.active[aid].state == "stale":
+                alert = self.active[aid]  # resumes as it was: the same alert, not a new one
+                out.append(self._again(alert, "firing", t, wall_s))
         for what in (LINK_STALE, LINK_LOST):
             link = self.active.get(alert_id(vessel, *what))
             if link is not None:
                 out.append(self._emit(vessel, what, "resolved", 0.0, self.stale_s, t, link.since_s, wall_s))
         view.link_lost = False
-        for aid, tracker in view.trackers.items():
-            if tracker.state == "firing" and self.active.get(aid) and self.active[aid].state == "stale":
-                alert = self.active[aid]  # resumes as it was: the same alert, not a new one
-                out.append(self._again(alert, "firing", t, wall_s))
         return out
 
     # --- status -----------------------------------------------------------------------
