@@ -501,7 +501,8 @@ def test_an_alertmanager_down_from_the_start_gets_the_alert_once_up(fleet, am, w
     held = wait_for(lambda: am.alert(**PORT_WARNING), 5.0)
     assert held and held["status"]["state"] == "active"
     assert wait_for(lambda: notifications(webhook, **PORT_WARNING) == ["firing"], 10.0), webhook.bodies()
-    assert fleet.core.journal.delivered(am.url) == fleet.core.journal.last_id() == 2
+    journal = fleet.core.journal  # the outbox tells it what is out once a second: the cursor follows
+    assert wait_for(lambda: journal.delivered(am.url) == journal.last_id() == 2, 5.0), journal.delivered(am.url)
 
 
 def test_stale_alerts_stay_active_under_link_lost_and_silenced_vessels_are_dropped(fleet, am, webhook):

@@ -14,7 +14,7 @@ import pytest
 from services.analysis.analyze import analyze
 from services.sim.otter_plant import Current, OtterPlantParams
 from services.sim.scenarios import SCENARIOS, parse_fault
-from services.sim.simulator import SimConfig, simulate
+from services.sim.simulator import SimConfig, simulate_fleet
 from services.twin.angles import wrap_pi
 from services.twin.calibration import calibrate
 from services.twin.otter_params import OtterParams
@@ -23,17 +23,36 @@ ONSET_S = 60.0
 BOOK = OtterParams()
 
 
+def voyage(scenario, faults=(), seed=1, duration_s=150.0, current=Current(), plant=OtterPlantParams()):
+    """A run's arguments, defaults filled in: the key of its log."""
+    return scenario, tuple(faults), seed, duration_s, current, plant
+
+
+def config_of(scenario, faults, seed, duration_s, current, plant) -> SimConfig:
+    faults = [parse_fault(f) for f in faults]
+    path = SCENARIOS[scenario]()
+    return SimConfig(path, duration_s=duration_s, faults=faults, current=current, plant=plant, seed=seed)
+
+
 @functools.cache
-def run(scenario, faults=(), seed=1, duration_s=150.0, current=Current(), plant=OtterPlantParams()):
-    config = SimConfig(
-        SCENARIOS[scenario](),
-        duration_s=duration_s,
-        faults=[parse_fault(f) for f in faults],
-        current=current,
-        plant=plant,
-        seed=seed,
-    )
-    return simulate(config)
+def fleet() -> dict:
+    """Every voyage this module's tests sail, simulated as one fleet: a vessel's log is the
+    same alone or in a batch (tests/test_sim_world.py), and a batch of them costs about what one
+    vessel does."""
+    sides = ["straight", "s-turn"]
+    perturbed = [OtterPlantParams(hull=hull) for hull in PERTURBED.values()]
+    runs = [voyage("s-turn", seed=99, duration_s=300.0, plant=plant) for plant in [OtterPlantParams(), *perturbed]]
+    runs += [voyage(sc, ("port:0.3@60",), seed) for sc in sides for seed in (1, 2)]
+    runs += [voyage(sc, ("stbd:0.3@60",), 3) for sc in sides] + [voyage(sc, ("stbd:dead@60",), 4) for sc in sides]
+    runs += [voyage(sc, (), 5, 600.0, current) for sc, current in HEALTHY_CASES]
+    runs += [voyage(sc, ("port:0.3@60",), 6, 150.0, Current(), plant) for sc in sides for plant in perturbed]
+    return dict(zip(runs, simulate_fleet([config_of(*run) for run in runs])))
+
+
+def run(*args, **kwargs):
+    key = voyage(*args, **kwargs)
+    assert key in fleet(), f"add {key} to fleet()"
+    return fleet()[key]
 
 
 def fixes(log, commands=True):
