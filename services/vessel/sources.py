@@ -164,6 +164,7 @@ class LiveNmeaSource:
         self.sequencer = Sequencer()
         self._closed = False
         self._gen = self._run()
+        self._running = threading.Lock()  # held while a thread runs the generator
 
     @property
     def report(self):
@@ -173,15 +174,19 @@ class LiveNmeaSource:
         return self
 
     def __next__(self):
-        return next(self._gen)
+        with self._running:
+            return next(self._gen)
 
     def close(self) -> None:
-        """End the source (from any thread): it returns within poll_s, sockets closed."""
+        """End the source (from any thread): it returns within poll_s, sockets closed. A
+        generator another thread is running is left to see ``_closed`` (closing it from here
+        then crashed the interpreter: a segfault in CI, not the ValueError CPython promises)."""
         self._closed = True
-        try:
-            self._gen.close()  # at once when it is not running; otherwise it sees _closed
-        except ValueError:  # "generator already executing" in another thread
-            pass
+        if self._running.acquire(blocking=False):  # nobody runs it: close it at once
+            try:
+                self._gen.close()
+            finally:
+                self._running.release()
 
     def _halted(self) -> bool:
         return self._closed or self.stop.is_set()
