@@ -33,18 +33,29 @@ CASES = {  # name: (cell, fault, duration)
 }
 
 
+RUNS = [RunSpec(i, 0, cell, fault, duration, 100 + i) for i, (cell, fault, duration) in enumerate(CASES.values())]
+
+
+@functools.cache
+def voyages() -> tuple[dict, list[dict]]:
+    """The commissioning run and every case, simulated as one fleet (a vessel's log is the same
+    alone or in a batch; one at a time, the commissioning alone took ~25 s)."""
+    commissioning = commissioning_config(VESSEL, (0.6, 1.0, 1.4, 1.8))
+    first, *logs = simulate_fleet([commissioning, *(run_config(run, VESSEL) for run in RUNS)])
+    return first, logs
+
+
 @functools.cache
 def commissioned():
-    log = simulate_fleet([commissioning_config(VESSEL, (0.6, 1.0, 1.4, 1.8))])[0]
+    log = voyages()[0]
     names = ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg", "port_rpm_cmd", "stbd_rpm_cmd")
     return calibrate(list(zip(*(log[n].tolist() for n in names))))
 
 
 @functools.cache
 def outcomes() -> dict:
-    runs = [RunSpec(i, 0, cell, fault, duration, 100 + i) for i, (cell, fault, duration) in enumerate(CASES.values())]
+    runs, logs = RUNS, voyages()[1]
     configs = [run_config(run, VESSEL) for run in runs]
-    logs = simulate_fleet(configs)
     hull = commissioned().params
     records = feed_fleet(runs, logs, [hull] * len(runs), [c.t0_s for c in configs])
     return dict(zip(CASES, records))
