@@ -46,7 +46,7 @@ from services.estimator.hulls import HullStore
 from services.estimator.rendezvous import owner
 from services.twin.calibration import calibrate
 from services.twin.estimate_message import fault_estimate
-from services.twin.fleet import Fleet
+from services.twin.fleet import Fleet, warm_up
 from services.twin.twin import STATUSES, FedFixes, TwinConfig
 
 RATE_WINDOW_S = 10.0
@@ -146,6 +146,7 @@ class EstimatorCore:
         health_period_s: float | None = None,
         limits: VesselLimits = VesselLimits(),
     ) -> None:
+        warm_up()  # the compiled loops loaded before any service can take traffic (once a process)
         """Estimates every ``publish_period_s`` of vessel time (0: one per fix); health every
         ``health_period_s`` (by default the same, but at most once a vessel second)."""
         self.worker = worker

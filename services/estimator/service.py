@@ -24,7 +24,6 @@ from schemas.messages import FaultEstimate
 from services.estimator.core import EstimatorCore
 from services.metrics import DEFAULT_HOST, EstimatorMetrics
 from services.runtime import drain
-from services.twin.fleet import warm_up
 
 log = logging.getLogger("propwatch.estimator")
 
@@ -66,7 +65,6 @@ def run_estimator(
     ``metrics_port``: serve /metrics there (0: not served; services/metrics.py)."""
     if not keys.startswith("fleet/") or keys.count("/") != 1:
         raise ValueError(f"--keys must be a key expression for fleet/<vessel>, e.g. fleet/*, got {keys!r}")
-    warm_up()  # before the subscriptions: the first live fixes wait on no compiler
     fifo = zenoh.handlers.FifoChannel
     recovery = zenoh.ext.RecoveryConfig(heartbeat=True)  # a gap shows in the next sample or heartbeat
     gnss = zenoh.ext.declare_advanced_subscriber(session, f"{keys}/gnss", fifo(200000), recovery=recovery)

@@ -5,6 +5,8 @@ runs as arrays over each group's vessels at once. A vessel appears at most once 
 call, so two fixes of the same vessel in one batch run in order, one round after the other.
 """
 
+import functools
+
 import numpy as np
 
 from services.twin.models import MODELS
@@ -75,9 +77,11 @@ def _pairs(port, stbd) -> np.ndarray:
     return np.array([port, stbd], dtype=float).T
 
 
+@functools.cache
 def warm_up() -> None:
     """Run a few fixes through a twin of each model, so that every compiled loop is loaded
-    (compiled, the first time on a machine: seconds) before a service takes live traffic."""
+    (compiled, the first time on a machine: seconds) before a service takes live traffic.
+    Once a process."""
     fleet, vessels = Fleet(), list(MODELS)
     for model in vessels:
         fleet.add(model, TwinConfig(model=model))
