@@ -1,13 +1,15 @@
-"""The ``propwatch`` command line."""
+"""The ``propwatch`` command line.
+
+Building the parser imports no numpy or numba (a second of CPU and ~90 MB for every command,
+``propwatch status`` included): each command imports the twin, the simulator and the rest when it
+runs; the choices it offers come from services.choices.
+"""
 
 import argparse
 import sys
 
 from services import commands, demo, evaluate_cli, offline
-from services.sim.papersim import FAULT_TRUE, run_paper_sim, settle_times
-from services.twin.aekf import AekfConfig, program_source
-from services.twin.models import MODELS
-from services.twin.twin import TwinConfig
+from services.choices import MODEL_NAMES
 
 
 def _add_reproduce(sub) -> None:
@@ -32,6 +34,9 @@ def _add_reproduce(sub) -> None:
 
 
 def _run_paper_sim(args) -> int:
+    from services.sim.papersim import FAULT_TRUE, run_paper_sim, settle_times
+    from services.twin.aekf import AekfConfig
+
     config = AekfConfig(ordering=args.ordering, adapt=args.adapt, lam=args.lam, guard=args.guard)
     result = run_paper_sim(config, dt_s=args.dt, duration_s=args.duration, noise_seed=args.seed if args.noise else None)
     out = sys.stdout
@@ -71,7 +76,7 @@ def _add_program(sub) -> None:
         description="The straight-line program the twin runs each step for a model: every scalar "
         "operation of the AEKF recursion, inputs and outputs by name.",
     )
-    prog.add_argument("--model", choices=sorted(MODELS), required=True)
+    prog.add_argument("--model", choices=MODEL_NAMES, required=True)
     prog.add_argument(
         "--tuning",
         choices=("twin", "paper"),
@@ -82,6 +87,10 @@ def _add_program(sub) -> None:
 
 
 def _run_program(args) -> int:
+    from services.twin.aekf import AekfConfig, program_source
+    from services.twin.models import MODELS
+    from services.twin.twin import TwinConfig
+
     config = TwinConfig(model=args.model).tuning if args.tuning == "twin" else AekfConfig()
     sys.stdout.write(program_source(MODELS[args.model](), config))
     return 0

@@ -5,10 +5,13 @@ Each service: settings from `--config FILE` (its TOML table), PROPWATCH_* env va
 logs to stderr (`--log-format json`); stops cleanly on SIGINT/SIGTERM, closing its session.
 """
 
+from __future__ import annotations
+
 import argparse
 import json
 import sys
 import time
+from typing import TYPE_CHECKING
 
 import msgspec
 import zenoh
@@ -17,21 +20,17 @@ from schemas.codec import JSON, MSGPACK, decode
 from schemas.keys import FLEET_STATUS
 from schemas.messages import FleetStatus
 from services import offline
-from services.aggregator.alertmanager import alertmanager_sinks
-from services.aggregator.core import AggregatorCore
 from services.aggregator.journal import Journal
 from services.aggregator.outbox import CONFIRM_MARGIN_S
-from services.aggregator.service import run_aggregator
-from services.alerting.rule import default_rules
-from services.estimator.core import EstimatorCore, VesselLimits
-from services.estimator.hulls import HullStore
-from services.estimator.service import run_estimator
 from services.metrics import DEFAULT_HOST
-from services.profile import load_profile
 from services.runtime import lease_s, setup_logging, stop_on_signals, zenoh_config
 from services.settings import AggregatorSettings, EstimatorSettings, load_settings
 from services.vessel.agent import BUFFER, run_vessel
-from services.vessel.sources import is_live, open_source
+
+# the twin (numba), the profiles and sources, the aggregator's core (numpy) are imported by the
+# commands that run them, not for every command's parser: `propwatch status` needs none of them
+if TYPE_CHECKING:
+    from services.aggregator.core import AggregatorCore
 
 
 def _common(parser, metrics: bool = True) -> None:
@@ -211,6 +210,9 @@ def add_parsers(sub) -> None:
 
 
 def run_vessel_cmd(args) -> int:
+    from services.profile import load_profile
+    from services.vessel.sources import is_live, open_source
+
     setup_logging(args.log_format)
     stop = stop_on_signals()  # before the source: a live one stops on it while no data flows
     messages = open_source(
@@ -229,6 +231,10 @@ def run_vessel_cmd(args) -> int:
 
 
 def run_estimator_cmd(args) -> int:
+    from services.estimator.core import EstimatorCore, VesselLimits
+    from services.estimator.hulls import HullStore
+    from services.estimator.service import run_estimator
+
     s = load_settings(EstimatorSettings, "estimator", args.config, vars(args))
     setup_logging(args.log_format)
     limits = VesselLimits(fix_rate_hz=s.max_fix_rate, command_rate_hz=s.max_command_rate)  # validated as settings
@@ -240,6 +246,9 @@ def run_estimator_cmd(args) -> int:
 
 
 def aggregator_core(s: AggregatorSettings) -> AggregatorCore:
+    from services.aggregator.core import AggregatorCore
+    from services.alerting.rule import default_rules
+
     rules = default_rules(s.warning, s.critical, s.for_s, s.clear_s)
     return AggregatorCore(
         Journal(s.journal), rules, s.stale_s, s.link_lost_s, s.clear_s, s.silence, stalled_s=s.stalled_s
@@ -247,6 +256,9 @@ def aggregator_core(s: AggregatorSettings) -> AggregatorCore:
 
 
 def run_aggregator_cmd(args) -> int:
+    from services.aggregator.alertmanager import alertmanager_sinks
+    from services.aggregator.service import run_aggregator
+
     settings = load_settings(AggregatorSettings, "aggregator", args.config, vars(args))
     setup_logging(args.log_format)
     core = aggregator_core(settings)

@@ -8,29 +8,28 @@ hull is commissioned first (learned from a healthy simulated S-turn run) and giv
 estimators as default.toml, as an operator would after `propwatch calibrate`.
 """
 
+from __future__ import annotations
+
 import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import zenoh
 
 from schemas.codec import decode
 from schemas.keys import all_vessels
 from schemas.messages import Alert
-from services.aggregator.service import run_aggregator
 from services.commands import aggregator_core, fleet_table, query_status
-from services.estimator.core import EstimatorCore
-from services.estimator.hulls import HullStore
-from services.estimator.service import run_estimator
 from services.runtime import free_tcp_endpoint, setup_logging, zenoh_config
 from services.settings import AggregatorSettings
-from services.sim.scenarios import SCENARIOS, parse_fault
-from services.sim.simulator import SimConfig, redated, simulate_fleet
-from services.twin.calibration import calibrate
-from services.twin.otter_params import params_to_toml
 from services.vessel.agent import run_vessel
-from services.vessel.sources import from_log_columns, open_source
+
+# the simulator, the estimators (numba) and the rest are imported when the demo runs, not when
+# every command's parser is built
+if TYPE_CHECKING:
+    from services.sim.simulator import SimConfig
 
 FAULTS = {1: ["port:0.3@60"], 3: ["stbd:0.2@90"]}  # vessel index -> faults
 
@@ -61,6 +60,9 @@ def add_parser(sub) -> None:
 
 
 def fleet_configs(vessels: int, duration_s: float) -> dict[str, SimConfig]:
+    from services.sim.scenarios import SCENARIOS, parse_fault
+    from services.sim.simulator import SimConfig
+
     configs = {}
     for i in range(vessels):
         scenario = "straight" if i % 2 == 0 else "s-turn"
@@ -75,16 +77,27 @@ def fleet_configs(vessels: int, duration_s: float) -> dict[str, SimConfig]:
     return configs
 
 
-COMMISSIONING = SimConfig(SCENARIOS["s-turn"](), duration_s=300.0, seed=99)  # a healthy run
+def commissioning_config() -> SimConfig:
+    """A healthy run, the fleet's hull is learned from."""
+    from services.sim.scenarios import SCENARIOS
+    from services.sim.simulator import SimConfig
+
+    return SimConfig(SCENARIOS["s-turn"](), duration_s=300.0, seed=99)
 
 
 def commission_hull(directory: Path, log: dict) -> None:
     """Learn the fleet's hull once from the commissioning run's log; write default.toml."""
+    from services.twin.calibration import calibrate
+    from services.twin.otter_params import params_to_toml
+
     rows = zip(*(log[k] for k in ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg", "port_rpm_cmd", "stbd_rpm_cmd")))
     (directory / "default.toml").write_text(params_to_toml(calibrate(rows).params, "propwatch demo: commissioned hull"))
 
 
 def run_demo(args) -> int:
+    from services.estimator.hulls import HullStore
+    from services.sim.simulator import simulate_fleet
+
     setup_logging(args.log_format, "WARNING")
     endpoint = args.connect or free_tcp_endpoint()
     stop = threading.Event()
@@ -99,7 +112,7 @@ def run_demo(args) -> int:
         )
         # one batched run, the commissioning with the fleet, before any clock starts: each vessel
         # simulated in its own thread took the GIL in turns and sailed late
-        commissioning, *logs = simulate_fleet([COMMISSIONING, *configs.values()])
+        commissioning, *logs = simulate_fleet([commissioning_config(), *configs.values()])
         commission_hull(Path(tmp), commissioning)
         router = None if args.connect else zenoh.open(zenoh_config(mode="router", listen=[endpoint], connect=[]))
         sessions = [zenoh.open(zenoh_config(connect=[endpoint])) for _ in range(6)]
@@ -114,6 +127,10 @@ def run_demo(args) -> int:
 
 
 def _run(args, logs, sessions, journal, hulls, stop) -> int:
+    from services.aggregator.service import run_aggregator
+    from services.estimator.core import EstimatorCore
+    from services.estimator.service import run_estimator
+    from services.sim.simulator import redated
     from services.tracer.service import recording, run_tracer  # rerun-sdk: seconds to import, so not for every command
 
     watch, estimator_a, estimator_b, aggregator, fleet, tracer = sessions
@@ -172,6 +189,8 @@ def _run(args, logs, sessions, journal, hulls, stop) -> int:
 
 def _sail(session, vessel, log, stop, speed, done) -> None:
     """A vessel that sends its run, says it is done, and stays alive until the demo ends."""
+    from services.vessel.sources import from_log_columns
+
     run_vessel(session, vessel, _then_set(from_log_columns(log), done), stop, speed, linger=True)
 
 
@@ -179,6 +198,7 @@ def _sail_via_mavlink(session, vessel, log, stop, speed, done) -> None:
     """A simulated ArduPilot boat sends its run as MAVLink over UDP, paced; its vessel agent reads
     it as from a real boat (mavlink:udpin:) and publishes what it decodes."""
     from services.vessel.autopilot_sim import rows_of, send_udp, telemetry  # pymavlink: only for this
+    from services.vessel.sources import open_source
 
     source = open_source("mavlink:udpin:127.0.0.1:0", stop=stop)
     frames = telemetry(rows_of(log))

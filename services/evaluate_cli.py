@@ -6,9 +6,7 @@ import platform
 import sys
 import time
 
-import numpy as np
-
-from services.evaluation.campaign import DURATIONS, build_campaign
+from services.choices import CAMPAIGN_SIZES
 from services.evaluation.plot import NEEDS, have_matplotlib, plot_report
 
 
@@ -20,7 +18,7 @@ def add_parser(sub) -> None:
         " learn each hull once from a healthy commissioning run, run every log through the otter twin and the"
         " aggregator's alert rule, and measure the figures against propwatch's targets.",
     )
-    ev.add_argument("--size", choices=sorted(DURATIONS), default="small", help="small: CI; full: >= 100 vessel-hours")
+    ev.add_argument("--size", choices=CAMPAIGN_SIZES, default="small", help="small: CI; full: >= 100 vessel-hours")
     ev.add_argument("--seed", type=int, default=0, help="campaign seed: the same seed gives the same figures")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--out", help="write the JSON report (every run included) to this file")
@@ -34,6 +32,9 @@ def run_evaluate(args, stdout=None, stderr=None) -> int:
         raise ValueError(NEEDS)
     # the runner needs the simulator's fleet API: imported here, so that the rest of the CLI
     # does not depend on it
+    import numpy as np
+
+    from services.evaluation.campaign import build_campaign
     from services.evaluation.report import build_report, format_table
     from services.evaluation.runner import run_campaign
 

@@ -1,4 +1,10 @@
-"""``propwatch simulate``, ``calibrate`` and ``analyze``: the twin over files, no network."""
+"""``propwatch simulate``, ``calibrate`` and ``analyze``: the twin over files, no network.
+
+The parsers import neither the simulator nor the twin (numpy, numba): `vessel` shares the
+simulator's options, and every command builds them. The commands import what they run.
+"""
+
+from __future__ import annotations
 
 import csv
 import dataclasses
@@ -8,20 +14,18 @@ import sys
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import msgspec
 
-from services.analysis.analyze import TRACE_COLUMNS, analyze_many
-from services.analysis.progress import Progress
-from services.logs import NoUsableFix, read_log
-from services.profile import VesselProfile, load_profile
-from services.sim.otter_plant import Current, OtterPlantParams
-from services.sim.receiver import RECEIVERS
-from services.sim.scenarios import SCENARIOS, parse_fault, waypoints_from_csv
-from services.sim.sea import SEA_STATES
-from services.sim.simulator import LOG_COLUMNS, SimConfig, simulate
-from services.twin.calibration import calibrate
-from services.twin.otter_params import OtterParams, params_from_toml, params_to_toml
+from services.choices import RECEIVER_NAMES, SCENARIO_NAMES, SEA_STATE_NAMES
+
+if TYPE_CHECKING:
+    from services.profile import VesselProfile
+    from services.sim.otter_plant import Current
+    from services.sim.scenarios import Fault
+    from services.sim.simulator import SimConfig
+    from services.twin.otter_params import OtterParams
 
 
 def add_parsers(sub) -> None:
@@ -63,7 +67,7 @@ def add_parsers(sub) -> None:
 
 def add_sim_options(sim) -> None:
     """The simulator's options (shared by `simulate` and `vessel --source sim:`)."""
-    sim.add_argument("--scenario", choices=sorted(SCENARIOS), default="straight")
+    sim.add_argument("--scenario", choices=SCENARIO_NAMES, default="straight")
     sim.add_argument("--waypoints", help="CSV with north_m,east_m (overrides --scenario)")
     sim.add_argument("--duration", type=float, default=600.0, help="seconds")
     sim.add_argument("--speed-mps", type=float, default=1.5, help="speed set-point, m/s")
@@ -74,13 +78,13 @@ def add_sim_options(sim) -> None:
         type=parse_fault,
         help="e.g. port:0.3@60, stbd:ramp:0.4@30-90, port:pulse:0.5@60-120/10, stbd:dead@60, both:ramp:0.25@60-1860",
     )
-    sim.add_argument("--current", type=_parse_current, default=Current(), help="SPEED@TOWARDS_DEG, e.g. 0.3@120")
+    sim.add_argument("--current", type=_parse_current, help="SPEED@TOWARDS_DEG, e.g. 0.3@120")
     sim.add_argument(
         "--plant", help="TOML of the plant's parameters (OtterPlantParams), to simulate a hull unlike the book"
     )
-    sim.add_argument("--sea", choices=sorted(SEA_STATES), default="calm", help="waves and wind (docs/simulator.md)")
+    sim.add_argument("--sea", choices=SEA_STATE_NAMES, default="calm", help="waves and wind (docs/simulator.md)")
     sim.add_argument(
-        "--receiver", choices=sorted(RECEIVERS), default="ideal", help="GNSS receiver preset (docs/simulator.md)"
+        "--receiver", choices=RECEIVER_NAMES, default="ideal", help="GNSS receiver preset (docs/simulator.md)"
     )
     # each of these, given, overrides its field of the --receiver preset
     sim.add_argument("--rate", type=float, help="GNSS rate, Hz (default: the --receiver preset's)")
@@ -94,14 +98,28 @@ def add_sim_options(sim) -> None:
     sim.add_argument("--seed", type=int, default=0)
 
 
+def parse_fault(text: str) -> Fault:
+    """services.sim.scenarios.parse_fault, imported when a --fault is given (argparse names the
+    type by its __name__ in its error: "invalid parse_fault value")."""
+    from services.sim import scenarios
+
+    return scenarios.parse_fault(text)
+
+
 def sim_config(args) -> SimConfig:
+    from services.sim.otter_plant import Current, OtterPlantParams
+    from services.sim.receiver import RECEIVERS
+    from services.sim.scenarios import SCENARIOS, waypoints_from_csv
+    from services.sim.sea import SEA_STATES
+    from services.sim.simulator import SimConfig
+
     waypoints = waypoints_from_csv(Path(args.waypoints).read_text()) if args.waypoints else SCENARIOS[args.scenario]()
     return SimConfig(
         waypoints=waypoints,
         duration_s=args.duration,
         speed_mps=args.speed_mps,
         faults=args.fault,
-        current=args.current,
+        current=args.current if args.current is not None else Current(),
         plant=_hull(args.plant, OtterPlantParams),
         sea=SEA_STATES[args.sea],
         gnss=dataclasses.replace(
@@ -136,6 +154,8 @@ def _parse_speeds(text: str) -> tuple[float, ...]:
 
 
 def _parse_current(text: str) -> Current:
+    from services.sim.otter_plant import Current
+
     try:
         speed, towards = (float(v) for v in text.split("@"))
     except ValueError:
@@ -145,14 +165,20 @@ def _parse_current(text: str) -> Current:
     return Current(speed, towards % 360.0)
 
 
-def _hull(path: str | None, kind=OtterParams, default=None):
-    """The hull TOML at path, else ``default`` (a vessel profile's hull), else the book's."""
+def _hull(path: str | None, kind=None, default=None):
+    """The hull TOML at path, else ``default`` (a vessel profile's hull), else the book's
+    (``kind``: OtterParams unless given)."""
+    from services.twin.otter_params import OtterParams, params_from_toml
+
+    kind = kind or OtterParams
     if path:
         return params_from_toml(Path(path).read_text(), kind)
     return default if default is not None else kind()
 
 
 def run_simulate(args) -> int:
+    from services.sim.simulator import LOG_COLUMNS, simulate
+
     config = sim_config(args)
     log = simulate(config)
     with open(args.out, "w", newline="") as f:
@@ -165,6 +191,8 @@ def run_simulate(args) -> int:
 
 
 def _read(path: str, profile: VesselProfile):
+    from services.logs import NoUsableFix, read_log
+
     try:
         fixes, report = read_log(path, profile=profile)
     except NoUsableFix as error:
@@ -174,6 +202,10 @@ def _read(path: str, profile: VesselProfile):
 
 
 def run_calibrate(args) -> int:
+    from services.profile import load_profile
+    from services.twin.calibration import calibrate
+    from services.twin.otter_params import params_to_toml
+
     profile = load_profile(args.profile)
     fixes, report = _read(args.log, profile)
     if fixes is None:
@@ -235,6 +267,8 @@ class LogAnalysis:
 
 def read_logs(paths, profile: VesselProfile, vessel: str | None = None) -> list[LogAnalysis]:
     """Each log read (``vessel`` names a single log; else each its file name)."""
+    from services.logs import NoUsableFix, read_log
+
     out = []
     for path in paths:
         log = LogAnalysis(Path(path), vessel or Path(path).stem)
@@ -248,6 +282,8 @@ def read_logs(paths, profile: VesselProfile, vessel: str | None = None) -> list[
 
 def analyze_logs(logs: list[LogAnalysis], model: str, hull: OtterParams, learn_s: float, progress=None) -> None:
     """The logs read as one batched fleet (``analyze_many``): each one's result, or its error."""
+    from services.analysis.analyze import analyze_many
+
     ready = [log for log in logs if log.error is None]
     results = analyze_many([(log.vessel, log.fixes) for log in ready], model, hull, learn_s, progress=progress)
     for log, result in zip(ready, results):
@@ -258,6 +294,10 @@ def analyze_logs(logs: list[LogAnalysis], model: str, hull: OtterParams, learn_s
 
 
 def run_analyze(args) -> int:
+    from services.analysis.analyze import TRACE_COLUMNS
+    from services.analysis.progress import Progress
+    from services.profile import load_profile
+
     profile = load_profile(args.profile)
     paths = log_paths(args.logs)
     single = len(paths) == 1

@@ -25,7 +25,7 @@ import msgspec.inspect as mi
 from schemas.keys import VESSEL_ID
 from services.aggregator.alertmanager import RESEND_S
 from services.alerting.rule import CRITICAL_LOSS, WARNING_LOSS
-from services.estimator.core import Positive, VesselLimits
+from services.estimator.limits import Positive, VesselLimits
 
 # \A..\Z: msgspec searches the pattern, and "$" would let a trailing newline in
 Id = Annotated[str, msgspec.Meta(pattern=rf"\A{VESSEL_ID.pattern}\Z")]

@@ -25,9 +25,6 @@ import logging
 import math
 import operator
 from dataclasses import dataclass, field
-from typing import Annotated
-
-import msgspec
 
 from schemas.codec import DecodeError, decode, decode_finite
 from schemas.keys import BadKey, parse_vessel_key
@@ -43,6 +40,7 @@ from schemas.messages import (
 from services.burstlog import BurstLog
 from services.estimator.budget import Budget, admit, full_budget
 from services.estimator.hulls import HullStore
+from services.estimator.limits import VesselLimits
 from services.estimator.rendezvous import owner
 from services.twin.calibration import calibrate
 from services.twin.estimate_message import fault_estimate
@@ -56,22 +54,6 @@ ROUTES_MAX = 100_000  # keys whose owner is remembered (forgotten all at once be
 SWEEP_S = 1.0  # wall seconds between looks at every vessel (eviction, health for rejections alone)
 
 log = logging.getLogger("propwatch.estimator")
-
-
-Positive = Annotated[float, msgspec.Meta(gt=0)]
-
-
-class VesselLimits(msgspec.Struct, frozen=True, kw_only=True):
-    """What one vessel may cost a worker (issue 13). Rates are per vessel second, a few times
-    a receiver's: 5 Hz fixes are the Otter's, 10-20 Hz receivers want a higher fix rate."""
-
-    fix_rate_hz: Positive = 25.0
-    command_rate_hz: Positive = 50.0
-    burst_s: Positive = 2.0  # vessel seconds of messages admitted at once
-    backlog: Annotated[int, msgspec.Meta(ge=1)] = (
-        10_000  # messages a vessel may have waiting (a cache gives back 3 000 a key)
-    )
-    rounds: Annotated[int, msgspec.Meta(ge=1)] = 16  # fixes a vessel a step at most
 
 
 @dataclass(slots=True)
