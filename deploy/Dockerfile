@@ -21,10 +21,19 @@ COPY --from=build /opt/propwatch /opt/propwatch
 # each container's certificates are mounted at /etc/propwatch/tls, never baked in
 COPY deploy/zenoh /etc/propwatch/zenoh
 RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/propwatch --create-home propwatch \
-    && install -d -o propwatch -g propwatch /var/lib/propwatch/journal /var/lib/propwatch/recordings
-ENV PATH=/opt/propwatch/bin:$PATH PYTHONUNBUFFERED=1
+    && install -d -o propwatch -g propwatch /var/lib/propwatch/journal /var/lib/propwatch/recordings \
+        /opt/propwatch/cache
+# the twin's compiled loops (services/twin/compiled.py: generated kernels, numba's machine code)
+ENV PATH=/opt/propwatch/bin:$PATH PYTHONUNBUFFERED=1 PROPWATCH_CACHE=/opt/propwatch/cache
 USER 10001:10001
 WORKDIR /var/lib/propwatch
+# compile them now, as the user the services run as and into the PROPWATCH_CACHE above, so that
+# a container's first start reads them (~0.3 s) instead of compiling (~17 s of CPU). The cache
+# stays owned by propwatch: numba uses a cache directory only when it can write to it (else it
+# falls back to another, empty one), and a new tuning adds a kernel. numba keys its machine code
+# by the CPU (model and features): an image built on one CPU model and run on another compiles
+# again on first start (numba checks this; nothing stale runs), into the same directory.
+RUN python -c "from services.twin.fleet import warm_up; warm_up()"
 # volumes: the aggregator's alert journal, the tracer's recordings (named volumes copy this
 # ownership when they are first created)
 VOLUME ["/var/lib/propwatch/journal", "/var/lib/propwatch/recordings"]

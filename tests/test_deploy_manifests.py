@@ -4,6 +4,7 @@ Dockerfile on the image, the config directory and the certificate directory. No 
 or cluster runs here: this is what can be checked without one."""
 
 import importlib.metadata
+import json
 import re
 import shlex
 import tomllib
@@ -69,6 +70,50 @@ def test_the_dockerfile_builds_one_slim_non_root_image_that_runs_propwatch():
     assert ["deploy/zenoh", CONFIG_DIR] in copies
     health = found["HEALTHCHECK"][0]
     assert f"{CONFIG_DIR}/shore.json5" in health and '"status"' in health
+
+
+def final_stage() -> list[tuple[str, str]]:
+    """The final stage's instructions in order, (KEYWORD, rest), continuation lines joined."""
+    text = re.sub(r"\\\n\s*", " ", (DEPLOY / "Dockerfile").read_text())
+    lines = [line for line in text.splitlines() if line.strip() and not line.startswith("#")]
+    last_from = max(i for i, line in enumerate(lines) if line.upper().startswith("FROM "))
+    return [(line.partition(" ")[0].upper(), line.partition(" ")[2].strip()) for line in lines[last_from:]]
+
+
+def test_the_image_compiles_the_twin_at_build_into_the_cache_it_runs_with():
+    """The twin's compiled loops are compiled when the image is built, as the services' user and
+    into the PROPWATCH_CACHE the containers run with: a first start reads them, not ~17 s of
+    compiling (services/twin/compiled.py, services.twin.fleet.warm_up)."""
+    env: dict[str, str] = {}
+    user = None
+    warm_up = None  # (env, user) the warm-up RUN sees
+    for keyword, rest in final_stage():
+        if keyword == "ENV":
+            env.update(word.split("=", 1) for word in shlex.split(rest))
+        elif keyword == "USER":
+            user = rest
+        elif keyword == "RUN" and "warm_up()" in rest:
+            assert warm_up is None, "one warm-up"
+            words = shlex.split(rest)
+            inline = dict(w.split("=", 1) for w in words[: next(i for i, w in enumerate(words) if "=" not in w)])
+            assert words[len(inline) :] == [
+                "python",
+                "-c",
+                "from services.twin.fleet import warm_up; warm_up()",
+            ]
+            warm_up = ({**env, **inline}, user)
+    assert warm_up is not None, "no RUN of services.twin.fleet.warm_up() in the final stage"
+    build_env, build_user = warm_up
+    cache = env.get("PROPWATCH_CACHE")
+    assert cache and cache.startswith("/"), "the image sets PROPWATCH_CACHE"
+    assert build_env.get("PROPWATCH_CACHE") == cache  # compiled where the containers look
+    assert build_env["PATH"].startswith("/opt/propwatch/bin:")  # the image's python, with propwatch
+    assert build_user == user and user.split(":")[0] == "10001"  # as the services run, so they own it
+    # made for the propwatch user before the warm-up (numba caches only where it can write)
+    made = [rest for keyword, rest in final_stage() if keyword == "RUN" and "install -d -o propwatch" in rest]
+    assert any(cache in shlex.split(rest) for rest in made), f"{cache} made owned by propwatch"
+    volumes = [v for keyword, rest in final_stage() if keyword == "VOLUME" for v in json.loads(rest)]
+    assert not any(cache == v or cache.startswith(v + "/") for v in volumes)  # a mount would hide it
 
 
 def test_compose_runs_every_service_from_the_image_with_its_own_identity(compose, pki):
