@@ -12,6 +12,7 @@ import numba
 import numpy as np
 
 from services.twin.columns import Columns
+from services.twin.compiled import contiguous
 from services.twin.thrust import RPM_PER_RADPS, mean_thrust_under_lag, thrust_n
 
 SETTLED_TAUS = 50.0  # e^-50 ~ 2e-22: after 50 time constants the shafts run at their command
@@ -89,10 +90,6 @@ def _state(cols: Columns) -> tuple:
     return cols.n_cmd, cols.commanded, cols.speed, cols.t, cols.thrust_mean, cols.thrust_time
 
 
-def _floats(a) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=float)  # one layout: numba compiles one signature
-
-
 def set_command(
     cols: Columns, rows: np.ndarray, t_s: np.ndarray, rpm: np.ndarray, hull, rpm_meas: np.ndarray | None = None
 ) -> None:
@@ -100,22 +97,20 @@ def set_command(
     first run under the command they had up to t_s. ``rpm_meas`` (NaN where not measured):
     the shaft speeds the vessel measured at t_s, which replace the lag model's at that
     instant; between measurements the lag carries them towards the command."""
-    meas = np.full((len(rows), 2), np.nan) if rpm_meas is None else _floats(rpm_meas)
-    k_fwd, k_rev, n_max, tau = (_floats(v) for v in (hull.k_fwd, hull.k_rev, hull.n_max_radps, hull.shaft_tau_s))
-    _set_commands(*_state(cols), _rows(rows), _floats(t_s), _floats(rpm), meas, k_fwd, k_rev, n_max, tau)
+    meas = np.full((len(rows), 2), np.nan) if rpm_meas is None else contiguous(rpm_meas)
+    k_fwd, k_rev, n_max, tau = (contiguous(v) for v in (hull.k_fwd, hull.k_rev, hull.n_max_radps, hull.shaft_tau_s))
+    _set_commands(
+        *_state(cols), contiguous(rows, np.intp), contiguous(t_s), contiguous(rpm), meas, k_fwd, k_rev, n_max, tau
+    )
 
 
 def take_mean_thrust(cols: Columns, rows: np.ndarray, t_s: np.ndarray, hull) -> np.ndarray:
     """u for the steps that end at t_s: the mean thrust (port, stbd) since each row's last fix
     (the thrust now when no time has passed on the shafts' clock); the integral starts over."""
     u = np.empty((len(rows), 2))
-    k_fwd, k_rev, tau = (_floats(v) for v in (hull.k_fwd, hull.k_rev, hull.shaft_tau_s))
-    _take_mean_thrust(*_state(cols), _rows(rows), _floats(t_s), k_fwd, k_rev, tau, u)
+    k_fwd, k_rev, tau = (contiguous(v) for v in (hull.k_fwd, hull.k_rev, hull.shaft_tau_s))
+    _take_mean_thrust(*_state(cols), contiguous(rows, np.intp), contiguous(t_s), k_fwd, k_rev, tau, u)
     return u
-
-
-def _rows(rows) -> np.ndarray:
-    return np.ascontiguousarray(rows, dtype=np.intp)
 
 
 def restart_clock(cols: Columns, rows: np.ndarray, t_s: np.ndarray) -> None:

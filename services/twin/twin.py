@@ -22,6 +22,7 @@ import numpy as np
 from services.twin.aekf import AekfBank, AekfConfig
 from services.twin.checks import FIX_REASONS, MAX_RPM, fix_codes
 from services.twin.columns import Columns
+from services.twin.compiled import contiguous
 from services.twin.geodesy import NedOrigin, geodetic_to_ne_m
 from services.twin.inputs import InputConfig, input_columns, saturate, update_inputs
 from services.twin.isolation import kinematic_side_losses
@@ -311,7 +312,8 @@ class TwinGroup:
         given, rpm = (no, fix[:, :2]) if commands is None else (commands[1], np.asarray(commands[0], dtype=float))
         cols = self.cols
         fix_codes(
-            *(_intp(slots), fix, _c(given_inputs), _c(values), _c(given), _c(rpm), self.otter),
+            *(contiguous(slots, np.intp), fix, contiguous(given_inputs, bool), contiguous(values)),
+            *(contiguous(given, bool), contiguous(rpm), self.otter),
             *(self.shafts.commanded, cols.t_last, cols.behind, codes, restart),
         )
         if restart.any():
@@ -419,14 +421,6 @@ COMMAND_REASONS = ("bad_command", "command_out_of_range", "command_time_ahead")
 def _outside_hull(u_min_mps, u_max_mps, speed_mps) -> np.ndarray:
     """Whether each vessel runs beyond the speeds its hull was learned at."""
     return (speed_mps < u_min_mps - HULL_SPEED_MARGIN_MPS) | (speed_mps > u_max_mps + HULL_SPEED_MARGIN_MPS)
-
-
-def _intp(rows) -> np.ndarray:
-    return np.ascontiguousarray(rows, dtype=np.intp)
-
-
-def _c(a) -> np.ndarray:
-    return np.ascontiguousarray(a)  # one array layout: numba compiles one signature
 
 
 def _first_failing(*failed: np.ndarray) -> np.ndarray:
