@@ -128,6 +128,12 @@ def add_parsers(sub) -> None:
         type=float,
         help=f"commands a vessel second admitted per vessel (default {e.max_command_rate:g})",
     )
+    est.add_argument(
+        "--current",
+        action="store_const",
+        const=True,
+        help="judge each vessel in the water's current found from its turns (default off; docs/design.md 3.1b)",
+    )
     est.set_defaults(run=run_estimator_cmd)
 
     a = AggregatorSettings()
@@ -234,11 +240,18 @@ def run_estimator_cmd(args) -> int:
     from services.estimator.core import EstimatorCore, VesselLimits
     from services.estimator.hulls import HullStore
     from services.estimator.service import run_estimator
+    from services.twin.current import CurrentConfig
 
     s = load_settings(EstimatorSettings, "estimator", args.config, vars(args))
     setup_logging(args.log_format)
     limits = VesselLimits(fix_rate_hz=s.max_fix_rate, command_rate_hz=s.max_command_rate)  # validated as settings
-    core = EstimatorCore(s.id, HullStore(s.hulls), publish_period_s=s.publish_period, learn_s=s.learn, limits=limits)
+    core = EstimatorCore(
+        *(s.id, HullStore(s.hulls)),
+        publish_period_s=s.publish_period,
+        learn_s=s.learn,
+        limits=limits,
+        current=CurrentConfig(enabled=s.current),
+    )
     stop = stop_on_signals()
     with _session(args) as session:
         run_estimator(session, core, stop, keys=args.keys, **_serving(args))

@@ -5,6 +5,7 @@ import os
 import platform
 import sys
 import time
+from dataclasses import replace
 
 from services.choices import CAMPAIGN_SIZES
 from services.evaluation.plot import NEEDS, have_matplotlib, plot_report
@@ -23,6 +24,9 @@ def add_parser(sub) -> None:
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--out", help="write the JSON report (every run included) to this file")
     ev.add_argument("--plot", help="write delay and estimate against true loss to this PNG (needs matplotlib)")
+    ev.add_argument(
+        "--current", action="store_true", help="twins judge in the water's current found from the turns (3.1b)"
+    )
     ev.set_defaults(run=run_evaluate)
 
 
@@ -36,7 +40,8 @@ def run_evaluate(args, stdout=None, stderr=None) -> int:
 
     from services.evaluation.campaign import build_campaign
     from services.evaluation.report import build_report, format_table
-    from services.evaluation.runner import run_campaign
+    from services.evaluation.runner import OTTER, run_campaign
+    from services.twin.current import CurrentConfig
 
     campaign = build_campaign(args.size, args.seed)
     tty = not args.json and stderr.isatty()
@@ -47,10 +52,12 @@ def run_evaluate(args, stdout=None, stderr=None) -> int:
         stderr.flush()
 
     wall, cpu = time.perf_counter(), time.process_time()
-    commissioned, records = run_campaign(campaign, progress if tty else None)
+    twin = replace(OTTER, current=CurrentConfig(enabled=True)) if args.current else OTTER
+    commissioned, records = run_campaign(campaign, progress if tty else None, twin)
     if tty:
         stderr.write("\n")
     report = build_report(campaign, commissioned, records)
+    report["campaign"]["current_from_turns"] = args.current
     report["wall_s"] = round(time.perf_counter() - wall, 3)
     report["cpu_s"] = round(time.process_time() - cpu, 3)
     report["machine"] = (

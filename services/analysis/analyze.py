@@ -131,8 +131,9 @@ class AnalysisResult:
 
 def _state_names(model: str) -> tuple:
     from services.twin.models import MODELS
+    from services.twin.twin import CURRENT_NAMES
 
-    return tuple(MODELS[model]().state_names)
+    return (*MODELS[model]().state_names, *CURRENT_NAMES)
 
 
 def has_commands(fixes) -> bool:

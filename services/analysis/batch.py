@@ -28,7 +28,7 @@ from services.alerting.rule import AlertTracker, default_rules, judge_estimate
 from services.twin.estimate_message import fault_estimate
 from services.twin.otter_params import OtterParams
 from services.twin.thrust import SIDES
-from services.twin.twin import STATUSES, TwinConfig, TwinGroup
+from services.twin.twin import CURRENT_NAMES, STATUSES, TwinConfig, TwinGroup
 
 STEP_S = 0.2  # the merge step: the fastest receiver's period
 FIX_FIELDS = ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")
@@ -119,7 +119,7 @@ class LogRun:
     k: np.ndarray
     t_s: np.ndarray
     status: np.ndarray  # codes into STATUSES
-    x: np.ndarray
+    x: np.ndarray  # the filter's state, then the current (services.twin.twin.CURRENT_NAMES)
     loss: np.ndarray
     loss_std: np.ndarray
     side_excited: np.ndarray
@@ -164,7 +164,7 @@ def run_logs(
             [log.rpm_meas if log.rpm_meas is not None else np.full((len(log), 2), np.nan) for log in logs]
         )
     from_s = np.full(n_logs, -math.inf) if judged_from_s is None else np.asarray(judged_from_s, dtype=float)
-    n_x = len(model.state_names)
+    n_x = len(model.state_names) + len(CURRENT_NAMES)  # the filter's state, then the current it was judged in
     out = {
         "accepted": np.zeros(total, bool),
         "t_s": np.zeros(total),
@@ -225,7 +225,7 @@ def run_logs(
         accepted[pos] = True
         t_out[pos] = fed.t_s
         status[pos] = fed.status
-        x[pos] = fed.x
+        x[pos] = np.concatenate([fed.x, fed.current], axis=1)
         loss[pos] = fed.loss
         loss_std[pos] = fed.loss_std
         side_excited[pos] = excited

@@ -43,6 +43,7 @@ from services.estimator.hulls import HullStore
 from services.estimator.limits import VesselLimits
 from services.estimator.rendezvous import owner
 from services.twin.calibration import calibrate
+from services.twin.current import CurrentConfig
 from services.twin.estimate_message import fault_estimate
 from services.twin.fleet import Fleet, warm_up
 from services.twin.twin import STATUSES, FedFixes, TwinConfig
@@ -127,10 +128,13 @@ class EstimatorCore:
         evict_after_s: float = EVICT_AFTER_S,
         health_period_s: float | None = None,
         limits: VesselLimits = VesselLimits(),
+        current: CurrentConfig = CurrentConfig(),
     ) -> None:
-        warm_up()  # the compiled loops loaded before any service can take traffic (once a process)
         """Estimates every ``publish_period_s`` of vessel time (0: one per fix); health every
-        ``health_period_s`` (by default the same, but at most once a vessel second)."""
+        ``health_period_s`` (by default the same, but at most once a vessel second); each twin
+        judges its vessel in the water's frame when ``current`` is enabled."""
+        warm_up()  # the compiled loops loaded before any service can take traffic (once a process)
+        self.current = current
         self.worker = worker
         self.limits = limits
         self._rates = (limits.command_rate_hz, limits.fix_rate_hz)
@@ -289,7 +293,7 @@ class EstimatorCore:
         if last is not None and last.model == state.model:  # used: from now on our twin knows better
             theta0 = (last.port_loss, last.stbd_loss) if state.model == "otter" else (last.theta_a, last.theta_r)
             del self.last_published[vessel]
-        return self.fleet.add(vessel, TwinConfig(model=state.model, hull=hull), theta0=theta0)
+        return self.fleet.add(vessel, TwinConfig(model=state.model, hull=hull, current=self.current), theta0=theta0)
 
     # --- work -------------------------------------------------------------------------
     @property
@@ -427,7 +431,7 @@ class EstimatorCore:
             return
         state.hull, state.learning = "learned", []
         self._retire_twin(vessel)
-        twin = self.fleet.add(vessel, TwinConfig(model="otter", hull=hull))
+        twin = self.fleet.add(vessel, TwinConfig(model="otter", hull=hull, current=self.current))
         t, port, stbd = state.last_command
         twin.command(t, port, stbd)
         log.info("vessel %s: hull learned from %.0f s and frozen", vessel, self.learn_s)
@@ -437,7 +441,7 @@ class EstimatorCore:
         if not due:
             return []
         rows = [j for j, _ in due]
-        t_s, status, x = fed.t_s[rows].tolist(), fed.status[rows].tolist(), fed.x[rows].tolist()
+        t_s, status, states = fed.t_s[rows].tolist(), fed.status[rows].tolist(), fed.states(rows)
         loss, loss_std, excited, level = (
             a[rows].tolist() for a in (fed.loss, fed.loss_std, fed.side_excited, fed.side_excitation)
         )
@@ -461,7 +465,7 @@ class EstimatorCore:
                         judged=state.hull != "learning",  # nothing is judged before the hull is learned
                         theta_a=theta[k][0] if kinematic else None,
                         theta_r=theta[k][1] if kinematic else None,
-                        state=dict(zip(model.state_names, x[k])),
+                        state=states[k],
                         hull=state.hull,
                         worker=self.worker,
                         fixes=state.fixes,

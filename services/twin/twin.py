@@ -23,6 +23,7 @@ from services.twin.aekf import AekfBank, AekfConfig
 from services.twin.checks import FIX_REASONS, MAX_RPM, fix_codes
 from services.twin.columns import Columns
 from services.twin.compiled import contiguous
+from services.twin.current import CurrentConfig, current_columns, to_water_frame
 from services.twin.geodesy import NedOrigin, geodetic_to_ne_m
 from services.twin.inputs import InputConfig, input_columns, saturate, update_inputs
 from services.twin.isolation import kinematic_side_losses
@@ -70,6 +71,7 @@ class TwinConfig:
     model: str = "kinematic"
     aekf: AekfConfig | None = None  # None: TUNING[model]
     inputs: InputConfig = InputConfig()
+    current: CurrentConfig = CurrentConfig()  # the water's current, from the turns (services.twin.current)
     hull: OtterParams = OtterParams()  # the otter model's parameters (book values or learned)
     origin: NedOrigin | None = None  # None: the first fix
     flat_earth: bool = False  # the paper's eqs 27-28 instead of WGS-84 (with origin=None)
@@ -109,6 +111,7 @@ class Estimate:
 
 STATUSES: tuple[Status, ...] = ("warming_up", "ok", "no_excitation", "reset", "hull_out_of_range")  # FedFixes codes
 HULL_FIELDS = OtterParams.__struct_fields__
+CURRENT_NAMES = ("current_north_mps", "current_east_mps")
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,12 @@ class FedFixes:
     loss_std: np.ndarray
     side_excited: np.ndarray
     side_excitation: np.ndarray
+    current: np.ndarray  # (k, 2): the water's current the fix was judged in, north and east, m/s
+
+    def states(self, rows) -> list[dict[str, float]]:
+        """The filter's state (in the water's frame) and the current, by name, for accepted fixes ``rows``."""
+        names = (*self.model.state_names, *CURRENT_NAMES)
+        return [dict(zip(names, x + c)) for x, c in zip(self.x[rows].tolist(), self.current[rows].tolist())]
 
     def rejection(self, i: int) -> FixRejected:
         return FixRejected(self.reason[i], self.detail[i])
@@ -146,7 +155,7 @@ class FedFixes:
             t_s=float(self.t_s[j]),
             model=m.name,
             status=STATUSES[self.status[j]],
-            state=dict(zip(m.state_names, self.x[j].tolist())),
+            state=self.states([j])[0],
             theta=dict(zip(names, self.theta[j].tolist())),
             theta_std=dict(zip(names, self.theta_std[j].tolist())),
             excitation=dict(zip(names, self.excitation[j].tolist())),
@@ -181,7 +190,7 @@ class TwinGroup:
         self._course_row = names.index("course_rad")
         self._speed_var, self._course_var = float(r[names.index("speed_mps")]), float(r[self._course_row])
         self.rejections: list[Counter] = []  # per slot
-        self.inputs, self.shafts = input_columns(), shaft_columns()
+        self.inputs, self.shafts, self.current = input_columns(), shaft_columns(), current_columns()
         self.cols = Columns(
             t_last=(np.nan, float),
             behind=(0, np.int64),
@@ -199,7 +208,7 @@ class TwinGroup:
 
     def _grow(self) -> None:
         capacity = len(self.bank.active)
-        for cols in (self.cols, self.inputs, self.shafts):
+        for cols in (self.cols, self.inputs, self.shafts, self.current):
             cols.grow(capacity)
         self.rejections += [Counter() for _ in range(capacity - len(self.rejections))]
 
@@ -209,7 +218,7 @@ class TwinGroup:
             np.zeros(self.bank.m), theta0=theta0, hull=self.model.params_row(hull) if self.otter else None
         )
         self._grow()
-        for cols in (self.cols, self.inputs, self.shafts):
+        for cols in (self.cols, self.inputs, self.shafts, self.current):
             cols.clear(slot)
         self.rejections[slot] = Counter()
         self.cols.hull[slot] = [getattr(hull, name) for name in HULL_FIELDS]
@@ -274,22 +283,32 @@ class TwinGroup:
         )
         ok = np.flatnonzero(code == 0)
         s, t = slots[ok], t_s[ok]
-        cols, hull = self.cols, self._hull(s)
+        cols, cfg, hull = self.cols, self.config, self._hull(s)
         new = np.isnan(cols.lat0[s])  # no origin yet: the first fix is
         cols.lat0[s[new]], cols.lon0[s[new]] = lat_deg[ok][new], lon_deg[ok][new]
-        north, east = geodetic_to_ne_m(
-            lat_deg[ok], lon_deg[ok], cols.lat0[s], cols.lon0[s], cols.h0[s], self.config.flat_earth
+        north, east = geodetic_to_ne_m(lat_deg[ok], lon_deg[ok], cols.lat0[s], cols.lon0[s], cols.h0[s], cfg.flat_earth)
+        # judged in the water's frame: speed and course through the water, positions less the drift
+        thrust = take_mean_thrust(self.shafts, s, t, hull) if self.otter else None
+        water, current = to_water_frame(
+            *(self.current, s, t, north, east, sog_mps[ok], np.radians(cog_deg[ok])),
+            # the thrust the propellers deliver as the twin knows them, which sets the speed through
+            # the water (an autopilot compensating a loss commands more for the same speed)
+            np.full(len(s), np.nan) if thrust is None else ((1.0 - self.bank.theta[s]) * thrust).sum(axis=1),
+            *(cfg.current, cfg.inputs.min_speed_mps),
         )
-        a, r, course, low_speed, restarted = update_inputs(
-            self.inputs, s, t, sog_mps[ok], np.radians(cog_deg[ok]), self.config.inputs
+        north, east, speed = water[:, 0], water[:, 1], water[:, 2]
+        a, r, course, low_speed, restarted = update_inputs(self.inputs, s, t, speed, water[:, 3], cfg.inputs)
+        u = (
+            thrust
+            if self.otter
+            else self._gnss_inputs(a, r, None if inputs is None else (inputs[0][ok], inputs[1][ok]))
         )
-        u = self._step_inputs(s, t, a, r, hull, None if inputs is None else (inputs[0][ok], inputs[1][ok]))
         r_extra = np.zeros((len(s), self.bank.m))
-        r_extra[:, self._course_row] = self._course_extra_var(sog_mps[ok], low_speed)
+        r_extra[:, self._course_row] = self._course_extra_var(speed, low_speed)
         if commands is not None:
             given = commands[1][ok]
             set_command(self.shafts, s[given], t[given], commands[0][ok][given], self._hull(s[given]))
-        y = np.stack([north, east, sog_mps[ok], course], axis=1)
+        y = np.stack([north, east, speed, course], axis=1)
         started = ~cols.started[s] | restarted
         if started.any():
             self.bank.restart_state(s[started], y[started])
@@ -298,7 +317,7 @@ class TwinGroup:
         cols.t_start[s] = np.where(started, t, cols.t_start[s])
         dt = t - cols.t_last[s]  # nan after no fix: only on a (re)start, which is not stepped
         cols.t_last[s] = t
-        return self._finish(reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull)
+        return self._finish(reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull, current)
 
     def _validate(self, slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands):
         """Code into FIX_REASONS per row (0: accepted; services.twin.checks). A fix that
@@ -324,10 +343,9 @@ class TwinGroup:
             restart_clock(self.shafts, s, t_s[restart])
         return codes
 
-    def _step_inputs(self, slots, t_s, a, r, hull, inputs) -> np.ndarray:
-        """u for the steps that end at these fixes."""
-        if self.otter:
-            return take_mean_thrust(self.shafts, slots, t_s, hull)
+    def _gnss_inputs(self, a, r, inputs) -> np.ndarray:
+        """The kinematic model's u for the steps that end at these fixes: the GNSS-derived (a, r),
+        or the supplied inputs where given."""
         u = np.stack([a, r], axis=1)
         if inputs is None:
             return u
@@ -335,7 +353,7 @@ class TwinGroup:
         supplied = saturate(inputs[0], np.array([cfg.a_max_mps2, cfg.r_max_radps]))
         return np.where(inputs[1][:, None], supplied, u)
 
-    def _finish(self, reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull) -> FedFixes:
+    def _finish(self, reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull, current) -> FedFixes:
         """Step the fixes that continue a history and gather every accepted fix's estimate."""
         bank, cols, cfg = self.bank, self.cols, self.config
         status = np.zeros(len(s), np.int64)  # warming_up, also on a (re)start: nothing stepped
@@ -384,6 +402,7 @@ class TwinGroup:
             loss_std=loss_std,
             side_excited=seen & judged,
             side_excitation=self.side_excitation(level),
+            current=current,
         )
 
     def side_excitation(self, level: np.ndarray) -> np.ndarray:

@@ -1,0 +1,305 @@
+"""The water's current from the turns a vessel makes, and its fixes in the water's frame.
+
+The twin's models move a hull through the water along its course, but GNSS measures motion
+over the ground: in a current c the ground velocity is v = U h + c, with U the speed through
+the water and h the unit heading. A vessel turning at a steady speed through the water traces
+a circle in velocity space centred on c: |v - c|^2 = U^2. Expanded, that is linear in the
+unknowns,
+
+    |v|^2 = 2 c . v + (U^2 - |c|^2):
+
+an exponentially weighted least-squares fit of the fixes' velocity vectors gives c and the
+covariance the fit's residuals imply. The fit needs no thrust, hull or loss, so it cannot
+mistake a failing propeller for a current; it needs the heading to change. On a straight leg
+its covariance is large and the current is held at what the last turns showed (at first 0:
+no current); and where the turns show it (S-turns, survey turns), a fit pinned to within
+``std_max_mps`` moves the current the twin uses towards it.
+
+The twin then judges each fix in the water's frame: velocity v - c (its length and direction
+are the speed and course through the water the models expect) and position less the drift the
+current carried the vessel (the integral of c). With no current found this is the identity.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from services.twin.columns import Columns
+from services.twin.compiled import contiguous
+
+
+@dataclass(frozen=True, slots=True)
+class CurrentConfig:
+    # Off by default: in the seeded campaign (docs/evaluation.md) it cut the false alarms of
+    # S-turns across a current by a third to three quarters, but a survey turn, where the hull
+    # slows as it turns, fits as a circle off centre: survey lines in still water then raised
+    # false alarms they did not raise before.
+    enabled: bool = False
+    window_s: float = 60.0  # the fit's memory (exponential weights)
+    std_max_mps: float = 0.03  # a fit is taken when it pins each component of c this well (1-sigma)
+    smooth_s: float = 10.0  # the current used moves towards a taken fit with this time constant
+    max_mps: float = 2.0  # a fitted current beyond this is no current but a misfit
+    min_samples: float = 20.0  # weighted fixes in the window before a fit counts
+    # the fit assumes one speed through the water: a thrust that moved this far (relative, its
+    # mean over thrust_tau_s: a shorter one moves with the waves) from where the window started
+    # starts the window anew
+    regime_change: float = 0.3
+    thrust_tau_s: float = 10.0
+    # a current must explain this share of the variance of |v|^2 over the window (against
+    # "no current": one speed whatever the heading), or the window shows none
+    explained_min: float = 0.5
+
+    def __post_init__(self) -> None:
+        names = ("window_s", "std_max_mps", "smooth_s", "max_mps", "min_samples", "regime_change", "thrust_tau_s")
+        for name in names:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"current.{name} must be finite and > 0, got {value}")
+        if not 0.0 <= self.explained_min < 1.0:
+            raise ValueError(f"current.explained_min must be in [0, 1), got {self.explained_min}")
+
+
+_SUMS = ("n", "x", "y", "xx", "xy", "yy", "xz", "yz", "z", "zz")  # weighted sums, z = x^2 + y^2
+
+
+def current_columns(capacity: int = 1) -> Columns:
+    """Each vessel's fit: the weighted sums of its velocity vectors' moments (``_SUMS``), the
+    time of its last fix, the current used (m/s, north and east) and the drift it carried (m)."""
+    return Columns(
+        capacity,
+        sums=(0.0, float, len(_SUMS)),
+        t=(np.nan, float),
+        thrust=(np.nan, float),  # the thrust's recent mean, N
+        thrust_ref=(np.nan, float),  # and where it was when the window started
+        current=(0.0, float, 2),
+        drift=(0.0, float, 2),
+    )
+
+
+def to_water_frame(
+    cols: Columns, rows, t_s, north_m, east_m, sog_mps, cog_rad, thrust_n, cfg: CurrentConfig, min_speed_mps
+):
+    """Add one fix to each of ``rows`` (distinct, in time order per row) and return its
+    (north_m, east_m, speed_mps, course_rad) in the water's frame and the current used (k, 2).
+    ``thrust_n``: the total thrust over the step the fix ends. Where it is not known (NaN: a
+    GNSS-only twin) nothing tells a change of speed from a current, so none is fitted and the
+    frame stays the ground's."""
+    k = len(rows)
+    out = np.empty((k, 4))
+    current = np.zeros((k, 2))
+    if not cfg.enabled:
+        out[:, 0], out[:, 1], out[:, 2], out[:, 3] = north_m, east_m, sog_mps, cog_rad
+        return out, current
+    limits = (cfg.window_s, cfg.std_max_mps, cfg.smooth_s, cfg.max_mps, cfg.min_samples, float(min_speed_mps))
+    regime = (cfg.regime_change, cfg.thrust_tau_s, cfg.explained_min)
+    _update_rows(
+        *(cols.sums, cols.t, cols.thrust, cols.thrust_ref, cols.current, cols.drift),
+        contiguous(rows, np.intp),
+        *(contiguous(v) for v in (t_s, north_m, east_m, sog_mps, cog_rad, thrust_n)),
+        *limits,
+        *regime,
+        *(out, current),
+    )
+    return out, current
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _update_rows(
+    sums,
+    t,
+    thrust_mean,
+    thrust_ref,
+    current,
+    drift,
+    rows,
+    t_s,
+    north,
+    east,
+    sog,
+    cog,
+    thrust,
+    window_s,
+    std_max,
+    smooth_s,
+    max_mps,
+    min_n,
+    min_speed,
+    regime_change,
+    thrust_tau_s,
+    explained_min,
+    out,
+    current_out,
+):
+    """to_water_frame's loop: each row's window ages by the time since its last fix and takes the fix."""
+    for i in range(rows.shape[0]):
+        row = rows[i]
+        s = sums[row]
+        dt = t_s[i] - t[row]
+        if not (dt > 0.0 and dt <= 5.0 * window_s):  # first fix, a clock restart or a long gap
+            s[:] = 0.0
+            dt = 0.0
+        else:
+            drift[row, 0] += current[row, 0] * dt
+            drift[row, 1] += current[row, 1] * dt
+            s *= math.exp(-dt / window_s)  # the window ages
+        t[row] = t_s[i]
+        if math.isfinite(thrust[i]):  # a new speed through the water: a new window
+            if dt > 0.0 and math.isfinite(thrust_mean[row]):
+                thrust_mean[row] += (1.0 - math.exp(-dt / thrust_tau_s)) * (thrust[i] - thrust_mean[row])
+            else:
+                thrust_mean[row] = thrust_ref[row] = thrust[i]
+            if abs(thrust_mean[row] - thrust_ref[row]) > regime_change * max(abs(thrust_ref[row]), 1.0):
+                s[:] = 0.0
+                thrust_ref[row] = thrust_mean[row]
+        x, y = sog[i] * math.cos(cog[i]), sog[i] * math.sin(cog[i])
+        if sog[i] >= min_speed and math.isfinite(thrust[i]):  # slower, the receiver's COG is noise
+            z = x * x + y * y
+            s[0] += 1.0
+            s[1] += x
+            s[2] += y
+            s[3] += x * x
+            s[4] += x * y
+            s[5] += y * y
+            s[6] += x * z
+            s[7] += y * z
+            s[8] += z
+            s[9] += z * z
+            taken, c_n, c_e = _fit(s, std_max, max_mps, min_n, min_speed, explained_min)
+            if taken and dt > 0.0:
+                gain = 1.0 - math.exp(-dt / smooth_s)
+                current[row, 0] += gain * (c_n - current[row, 0])
+                current[row, 1] += gain * (c_e - current[row, 1])
+        w_n, w_e = x - current[row, 0], y - current[row, 1]
+        out[i, 0], out[i, 1] = north[i] - drift[row, 0], east[i] - drift[row, 1]
+        out[i, 2], out[i, 3] = math.sqrt(w_n * w_n + w_e * w_e), math.atan2(w_e, w_n)
+        current_out[i, 0], current_out[i, 1] = current[row, 0], current[row, 1]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _fit(s, std_max, max_mps, min_n, min_speed, explained_min):
+    """(taken, c_N, c_E): the circle through the window's velocity vectors by Taubin's fit
+    (G. Taubin, IEEE PAMI 13, 1991: the algebraic fit normalised by its gradient, nearly free
+    of the bias the plain algebraic fit has on a short, noisy arc), solved as the smallest root
+    of its characteristic polynomial by Newton's method from 0 (N. Chernov's formulation), from
+    the centred moments. Taken when the window holds enough fixes, the hull moves through the
+    water, the fit pins both components of c to std_max (the residual and the arc's geometry:
+    the fit's Fisher information), the current is plausible and explains the speeds."""
+    n = s[0]
+    if n < min_n:
+        return False, 0.0, 0.0
+    ex, ey, exx, exy, eyy, exz, eyz, ez, ezz = (
+        s[1] / n,
+        s[2] / n,
+        s[3] / n,
+        s[4] / n,
+        s[5] / n,
+        s[6] / n,
+        s[7] / n,
+        s[8] / n,
+        s[9] / n,
+    )
+    # centred: X = x - ex, Y = y - ey, Z = X^2 + Y^2 = z - 2 ex x - 2 ey y + k
+    k = ex * ex + ey * ey
+    mxx, myy, mxy = exx - ex * ex, eyy - ey * ey, exy - ex * ey
+    mz = mxx + myy
+    exZ = exz - 2.0 * ex * exx - 2.0 * ey * exy + k * ex
+    eyZ = eyz - 2.0 * ex * exy - 2.0 * ey * eyy + k * ey
+    mxz, myz = exZ - ex * mz, eyZ - ey * mz
+    mzz = (
+        ezz
+        + 4.0 * ex * ex * exx
+        + 4.0 * ey * ey * eyy
+        + k * k
+        - 4.0 * ex * exz
+        - 4.0 * ey * eyz
+        + 2.0 * k * ez
+        + 8.0 * ex * ey * exy
+        - 4.0 * k * ex * ex
+        - 4.0 * k * ey * ey
+    )
+    cov_xy = mxx * myy - mxy * mxy
+    a3 = 4.0 * mz
+    a2 = -3.0 * mz * mz - mzz
+    a1 = mzz * mz + 4.0 * cov_xy * mz - mxz * mxz - myz * myz - mz * mz * mz
+    a0 = mxz * mxz * myy + myz * myz * mxx - mzz * cov_xy - 2.0 * mxz * myz * mxy + mz * mz * cov_xy
+    root, value = 0.0, 1e300
+    for _ in range(20):
+        previous = value
+        value = a0 + root * (a1 + root * (a2 + root * a3))
+        if abs(value) > abs(previous):  # diverging: Taubin's root is lost, take the plain fit's
+            root = 0.0
+            break
+        slope = a1 + root * (2.0 * a2 + root * 3.0 * a3)
+        if slope == 0.0:
+            break
+        step = value / slope
+        root -= step
+        if abs(step) <= 1e-12 * max(abs(root), 1e-12):
+            break
+    root = max(root, 0.0)
+    det = root * root - root * mz + cov_xy
+    if not abs(det) > 1e-15:  # one heading (a straight leg): no circle
+        return False, 0.0, 0.0
+    c_n = (mxz * (myy - root) - myz * mxy) / det / 2.0 + ex
+    c_e = (myz * (mxx - root) - mxz * mxy) / det / 2.0 + ey
+    radius2 = (c_n - ex) ** 2 + (c_e - ey) ** 2 + mz
+    # the algebraic residual e = z - 2 c . v + |c|^2 - R^2, its mean square from the moments
+    px, py, q = -2.0 * c_n, -2.0 * c_e, c_n * c_n + c_e * c_e - radius2
+    residual = (
+        ezz
+        + 2.0 * px * exz
+        + 2.0 * py * eyz
+        + 2.0 * q * ez
+        + px * px * exx
+        + 2.0 * px * py * exy
+        + py * py * eyy
+        + 2.0 * q * px * ex
+        + 2.0 * q * py * ey
+        + q * q
+    )
+    # geometric: the radial residual's variance is e's over (2 R)^2, and the fit's information
+    # on (c, R) is sum [u 1]' [u 1] over the unit vectors u = (v - c) / R: a short arc pins c badly
+    if not radius2 > min_speed * min_speed:
+        return False, 0.0, 0.0
+    radius = math.sqrt(radius2)
+    var_r = max(residual, 0.0) / (4.0 * radius2)
+    dx, dy = ex - c_n, ey - c_e  # means of v - c
+    uxx = (mxx + dx * dx) / radius2
+    uyy = (myy + dy * dy) / radius2
+    uxy = (mxy + dx * dy) / radius2
+    info = np.array([[uxx, uxy, dx / radius], [uxy, uyy, dy / radius], [dx / radius, dy / radius, 1.0]]) * n
+    low = np.zeros((3, 3))
+    for j in range(3):
+        d = info[j, j] - np.sum(low[j, :j] ** 2)
+        if not d > 1e-12 * max(info[j, j], 1.0):
+            return False, 0.0, 0.0
+        low[j, j] = math.sqrt(d)
+        for i in range(j + 1, 3):
+            low[i, j] = (info[i, j] - np.sum(low[i, :j] * low[j, :j])) / low[j, j]
+    for j in range(2):
+        unit = np.zeros(3)
+        unit[j] = 1.0
+        if var_r * _solve(low, unit)[j] > std_max * std_max:
+            return False, 0.0, 0.0
+    # plausible: the vessel outruns the current (it could not hold a course otherwise), and the
+    # current explains the window's speeds better than one speed whatever the heading does
+    if c_n * c_n + c_e * c_e > min(max_mps * max_mps, radius2):
+        return False, 0.0, 0.0
+    if residual > (1.0 - explained_min) * (ezz - ez * ez):
+        return False, 0.0, 0.0
+    return True, c_n, c_e
+
+
+@numba.njit(cache=True)
+def _solve(low, b):
+    """x of (L L') x = b."""
+    n = b.shape[0]
+    y = np.empty(n)
+    for j in range(n):
+        y[j] = (b[j] - np.sum(low[j, :j] * y[:j])) / low[j, j]
+    x = np.empty(n)
+    for j in range(n - 1, -1, -1):
+        x[j] = (y[j] - np.sum(low[j + 1 :, j] * x[j + 1 :])) / low[j, j]
+    return x
