@@ -16,6 +16,7 @@ import numpy as np
 
 from services.twin.angles import unwrap_next_rad, wrap_pi_one
 from services.twin.columns import Columns
+from services.twin.compiled import contiguous
 from services.twin.straightline import VECTOR
 
 
@@ -91,11 +92,11 @@ def update_inputs(cols: Columns, rows: np.ndarray, t_s, sog_mps, cog_rad, cfg: I
     k = len(rows)
     a, r, course = np.empty(k), np.empty(k), np.empty(k)
     low_speed, restarted = np.empty(k, bool), np.empty(k, bool)
-    floats = (np.ascontiguousarray(v, dtype=float) for v in (t_s, sog_mps, cog_rad))  # one numba signature
+    floats = (contiguous(v) for v in (t_s, sog_mps, cog_rad))
     limits = (cfg.max_gap_s, cfg.min_speed_mps, cfg.a_max_mps2, cfg.r_max_radps, cfg.tau_a_s, cfg.tau_r_s)
     _update_rows(
         *(cols.t, cols.speed, cols.course, cols.n, cols.a, cols.r, cols.held),
-        np.ascontiguousarray(rows, dtype=np.intp),
+        contiguous(rows, np.intp),
         *floats,
         *limits,
         *(a, r, course, low_speed, restarted),

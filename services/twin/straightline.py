@@ -16,6 +16,11 @@ the source twice:
   operations rather than ~80 numpy calls on 4 x 4 arrays (~1-5 us each). Python float division
   by zero and math domain errors raise (ArithmeticError, ValueError) where numpy gives inf/NaN.
 
+The AEKF bank runs neither: it runs the same lines compiled to one loop over its vessels
+(``Program.statements``, services.twin.compiled). ``vector`` and ``scalar`` are the plain-Python
+references that loop is held to (tests/test_compiled.py, tests/test_aekf.py), and what a
+program runs on where nothing is compiled.
+
 ``Program.outputs`` names the outputs (when the traced function returns a dict) and
 ``Program.render`` prints the program for a reader, inputs and outputs by name.
 
