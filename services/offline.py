@@ -56,6 +56,9 @@ def add_parsers(sub) -> None:
     ana.add_argument(
         "--learn", type=float, default=0.0, metavar="S", help="learn the hull from the first S s (declared healthy)"
     )
+    ana.add_argument(
+        "--current", action="store_true", help="judge in the water's current found from the turns (docs/design.md 3.1b)"
+    )
     ana.add_argument("--vessel", help="vessel id for the report (default: the file name; a single log only)")
     ana.add_argument("--json", action="store_true", help="print one JSON object per log, one a line (JSON Lines)")
     ana.add_argument("--trace", help="write every estimate to this CSV (a single log only)")
@@ -280,12 +283,21 @@ def read_logs(paths, profile: VesselProfile, vessel: str | None = None) -> list[
     return out
 
 
-def analyze_logs(logs: list[LogAnalysis], model: str, hull: OtterParams, learn_s: float, progress=None) -> None:
-    """The logs read as one batched fleet (``analyze_many``): each one's result, or its error."""
+def analyze_logs(
+    logs: list[LogAnalysis], model: str, hull: OtterParams, learn_s: float, progress=None, current: bool = False
+) -> None:
+    """The logs read as one batched fleet (``analyze_many``): each one's result, or its error;
+    ``current``: judged in the water's current found from the turns."""
     from services.analysis.analyze import analyze_many
+    from services.twin.current import CurrentConfig
 
     ready = [log for log in logs if log.error is None]
-    results = analyze_many([(log.vessel, log.fixes) for log in ready], model, hull, learn_s, progress=progress)
+    results = analyze_many(
+        [(log.vessel, log.fixes) for log in ready],
+        *(model, hull, learn_s),
+        progress=progress,
+        current=CurrentConfig(enabled=current),
+    )
     for log, result in zip(ready, results):
         if isinstance(result, ValueError):
             log.error = f"{log.path}: {result}"
@@ -308,7 +320,7 @@ def run_analyze(args) -> int:
     hull = _hull(args.params, default=profile.hull)
     progress = Progress(sum(len(log.fixes) for log in logs if log.fixes), enabled=None if not args.json else False)
     try:
-        analyze_logs(logs, args.model, hull, args.learn, progress)
+        analyze_logs(logs, args.model, hull, args.learn, progress, args.current)
     finally:
         progress.close()
     failed = 0

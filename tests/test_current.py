@@ -215,3 +215,24 @@ def test_the_estimator_judges_in_the_water_when_its_settings_say_so(tmp_path, mo
     fault = [m for _, m in core.step(10.0) if isinstance(m, FaultEstimate)][0]
     assert core.fleet.twins["v1"].config.current.enabled
     assert fault.state["current_north_mps"] == 0.0 and fault.state["current_east_mps"] == 0.0  # a straight leg
+
+
+def test_analyze_judges_a_log_in_the_water_when_told(tmp_path, capsys):
+    # `propwatch analyze --current` on the weave's log (as CSV with its commands): the trace's
+    # estimates carry the current found, the default keeps the ground's frame
+    from services import cli
+
+    log = logs()["weave-across"]
+    path = tmp_path / "weave.csv"
+    rows = zip(*(log[c].tolist() for c in COLUMNS))
+    path.write_text(",".join(COLUMNS) + "\n" + "".join(",".join(repr(v) for v in row) + "\n" for row in rows))
+    finals = {}
+    for flags in ([], ["--current"]):
+        trace = tmp_path / f"trace{len(flags)}.csv"
+        assert cli.main(["analyze", str(path), "--model", "otter", "--trace", str(trace), *flags]) == 0
+        header, *lines = trace.read_text().splitlines()
+        finals[bool(flags)] = dict(zip(header.split(","), lines[-1].split(",")))
+    capsys.readouterr()
+    assert float(finals[False]["current_north_mps"]) == float(finals[False]["current_east_mps"]) == 0.0
+    found = float(finals[True]["current_north_mps"]), float(finals[True]["current_east_mps"])
+    np.testing.assert_allclose(found, CROSS.north_east_mps, atol=0.06)

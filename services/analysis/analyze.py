@@ -19,6 +19,7 @@ import numpy as np
 from schemas.messages import Alert, FaultEstimate, GnssFix
 from services.analysis.batch import LogColumns, LogRun, estimate_of, run_logs
 from services.twin.calibration import Calibration, calibrate
+from services.twin.current import CurrentConfig
 from services.twin.otter_params import OtterParams
 from services.twin.thrust import SIDES
 from services.twin.twin import TwinConfig
@@ -42,7 +43,13 @@ ESTIMATE_COLUMNS = (
     "stbd_excitation",
 )
 FIX_COLUMNS = ("lat_deg", "lon_deg", "sog_mps", "cog_deg")
-TRACE_COLUMNS = (*ESTIMATE_COLUMNS, "speed_mps", "course_rad", *FIX_COLUMNS)
+STATE_COLUMNS = (
+    "speed_mps",
+    "course_rad",
+    "current_north_mps",
+    "current_east_mps",
+)  # through the water, and the current
+TRACE_COLUMNS = (*ESTIMATE_COLUMNS, *STATE_COLUMNS, *FIX_COLUMNS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,8 +63,7 @@ class TracePoint:
         est, fix = self.estimate, self.fix
         return {
             **{c: getattr(est, c) for c in ESTIMATE_COLUMNS},
-            "speed_mps": est.state["speed_mps"],
-            "course_rad": est.state["course_rad"],
+            **{c: est.state[c] for c in STATE_COLUMNS},
             **{c: getattr(fix, c) for c in FIX_COLUMNS},
         }
 
@@ -156,9 +162,10 @@ def analyze(
     rules=None,
     vessel: str = "vessel",
     progress=None,
+    current: CurrentConfig = CurrentConfig(),
 ) -> AnalysisResult:
     """One log: a fleet of one (``analyze_many``); raises ValueError when it cannot be analyzed."""
-    (result,) = analyze_many([(vessel, fixes)], model, hull, learn_s, rules, progress)
+    (result,) = analyze_many([(vessel, fixes)], model, hull, learn_s, rules, progress, current)
     if isinstance(result, ValueError):
         raise result
     return result
@@ -171,10 +178,12 @@ def analyze_many(
     learn_s: float = 0.0,
     rules=None,
     progress=None,
+    current: CurrentConfig = CurrentConfig(),
 ) -> list:
     """Logs, (vessel, fixes) each, as one batched fleet: one TwinGroup per model (``model``:
     auto, kinematic or otter, for every log), each log with ``hull`` or, with ``learn_s``, the
-    hull learned from its own first seconds. Per log, in order, its AnalysisResult, or the
+    hull learned from its own first seconds, judged in the water's current found from the
+    turns where ``current`` is enabled (docs/design.md 3.1b). Per log, in order, its AnalysisResult, or the
     ValueError that says why it could not be analyzed (no fix, no commands for the otter
     model or for learning, no usable fix). ``progress(n)`` is told each group call's fixes."""
     out: list = [None] * len(logs)
@@ -188,7 +197,7 @@ def analyze_many(
         prepared.setdefault(prepared_log[0], []).append((i, vessel, *prepared_log[1:]))
     for name, members in prepared.items():
         runs = run_logs(
-            TwinConfig(model=name),
+            TwinConfig(model=name, current=current),
             [m[2] for m in members],
             [m[3] for m in members],
             [m[1] for m in members],
