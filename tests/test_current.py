@@ -11,13 +11,16 @@ import pytest
 
 from schemas.codec import JSON, encode
 from schemas.messages import FaultEstimate, GnssFix, PropulsionCommand
+from services.analysis.batch import LogColumns, run_logs
 from services.sim.otter_plant import Current
 from services.sim.receiver import RECEIVERS
 from services.sim.scenarios import lawnmower_path, parse_fault, s_turn_path, straight_path
 from services.sim.sea import SEA_STATES
 from services.sim.simulator import SimConfig, simulate_fleet
 from services.twin.current import CurrentConfig, current_columns, to_water_frame
-from services.twin.twin import FixRejected, Twin, TwinConfig
+from services.twin.models import MODELS
+from services.twin.otter_params import OtterParams
+from services.twin.twin import TwinConfig
 from tests.cores import ingest_command, ingest_fix
 
 CROSS = Current(0.3, 135.0)  # square to the 45-degree base course
@@ -133,16 +136,22 @@ def logs() -> dict:
 
 def sail(name: str, config: TwinConfig = OTTER_IN_WATER):
     """(t from the start, current (k, 2), theta (k, 2)) of a twin fed the voyage."""
-    log, twin, rows = logs()[name], Twin(config), []
-    for t, lat, lon, sog, cog, port, stbd in zip(*(log[c].tolist() for c in COLUMNS)):
-        try:
-            est = twin.feed(t, lat, lon, sog, cog, commands=(port, stbd))
-        except FixRejected:
-            continue
-        state = est.state
-        rows.append((t, state["current_north_mps"], state["current_east_mps"], est.theta["port"], est.theta["stbd"]))
-    rows = np.array(rows)
-    return rows[:, 0] - rows[0, 0], rows[:, 1:3], rows[:, 3:5]
+    return sailed(config)[name]
+
+
+@functools.cache
+def sailed(config: TwinConfig) -> dict:
+    """Every voyage through one TwinGroup of this config, merged by time as ``propwatch analyze``
+    runs many logs (a vessel's estimates are the same alone or in a batch)."""
+    columns = [
+        LogColumns(*(log[c] for c in COLUMNS[:5]), rpm=np.stack([log["port_rpm_cmd"], log["stbd_rpm_cmd"]], axis=1))
+        for log in logs().values()
+    ]
+    runs = run_logs(config, columns, [OtterParams()] * len(columns), list(VOYAGES))
+    n = len(MODELS[config.model]().state_names)  # then the current (LogRun.x)
+    return {
+        name: (run.t_s - run.t_s[0], run.x[:, n : n + 2], run.loss) for name, run in zip(VOYAGES, runs, strict=True)
+    }
 
 
 def test_a_vessel_weaving_across_a_current_finds_it_in_a_moderate_sea():
