@@ -31,17 +31,17 @@ COLUMNS = ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg", "port_rpm_cmd", "s
 
 def feed_vectors(velocities, rate_hz=5.0, thrust=None, cfg=ON):
     """The current used after each of these ground velocity vectors (k, 2), one fix each, under
-    a steady thrust unless ``thrust`` (k,) is given."""
+    a steady thrust unless ``thrust`` (k,) is given (the propellers' total, shared equally, no loss)."""
     cols = current_columns()
     out = []
     for k, (v_n, v_e) in enumerate(velocities):
         t = np.array([k / rate_hz])
-        _, current = to_water_frame(
+        total = 100.0 if thrust is None else thrust[k]
+        *_, current = to_water_frame(
             *(cols, np.zeros(1, np.intp), t, np.zeros(1), np.zeros(1)),
             np.array([math.hypot(v_n, v_e)]),
             np.array([math.atan2(v_e, v_n)]),
-            np.array([100.0 if thrust is None else thrust[k]]),
-            *(cfg, 0.2),
+            *(np.full((1, 2), total / 2.0), np.zeros((1, 2)), cfg, 0.2),
         )
         out.append(current[0])
     return np.array(out)
@@ -66,12 +66,12 @@ def test_a_weave_at_one_speed_through_a_current_gives_the_current():
 def test_a_straight_leg_shows_no_current_and_the_frame_is_the_ground_frame():
     cols = current_columns()
     for k in range(600):  # 0.3 m/s of current along a straight leg: nothing a fit can see
-        out, current = to_water_frame(
+        *out, current = to_water_frame(
             *(cols, np.zeros(1, np.intp), np.array([0.2 * k]), np.array([1.0 * k]), np.array([2.0 * k])),
-            *(np.array([1.8]), np.array([0.7]), np.array([120.0]), ON, 0.2),
+            *(np.array([1.8]), np.array([0.7]), np.full((1, 2), 60.0), np.zeros((1, 2)), ON, 0.2),
         )
         assert current[0].tolist() == [0.0, 0.0]
-        np.testing.assert_allclose(out[0], [1.0 * k, 2.0 * k, 1.8, 0.7], atol=1e-12)
+        np.testing.assert_allclose([v[0] for v in out], [1.0 * k, 2.0 * k, 1.8, 0.7], atol=1e-12)
 
 
 def test_a_short_noisy_arc_is_not_taken_for_a_current():
@@ -195,12 +195,12 @@ def test_a_gnss_only_twin_fits_no_current():
     # without the thrust nothing tells a change of speed from a current: the frame is the ground's
     cols = current_columns()
     for k, (v_n, v_e) in enumerate(weave(300.0, current=np.array(CROSS.north_east_mps))):
-        out, current = to_water_frame(
+        _, _, speed, _, current = to_water_frame(
             *(cols, np.zeros(1, np.intp), np.array([0.2 * k]), np.zeros(1), np.zeros(1)),
-            *(np.array([math.hypot(v_n, v_e)]), np.array([math.atan2(v_e, v_n)]), np.array([np.nan])),
+            *(np.array([math.hypot(v_n, v_e)]), np.array([math.atan2(v_e, v_n)]), None, None),
             *(ON, 0.2),
         )
-        assert current[0].tolist() == [0.0, 0.0] and out[0, 2] == pytest.approx(math.hypot(v_n, v_e))
+        assert current[0].tolist() == [0.0, 0.0] and speed[0] == pytest.approx(math.hypot(v_n, v_e))
 
 
 def test_the_estimator_judges_in_the_water_when_its_settings_say_so(tmp_path, monkeypatch):

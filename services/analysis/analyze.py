@@ -43,12 +43,8 @@ ESTIMATE_COLUMNS = (
     "stbd_excitation",
 )
 FIX_COLUMNS = ("lat_deg", "lon_deg", "sog_mps", "cog_deg")
-STATE_COLUMNS = (
-    "speed_mps",
-    "course_rad",
-    "current_north_mps",
-    "current_east_mps",
-)  # through the water, and the current
+# the filter's speed and course (through the water), and the current it judged in
+STATE_COLUMNS = ("speed_mps", "course_rad", "current_north_mps", "current_east_mps")
 TRACE_COLUMNS = (*ESTIMATE_COLUMNS, *STATE_COLUMNS, *FIX_COLUMNS)
 
 
@@ -183,9 +179,9 @@ def analyze_many(
     """Logs, (vessel, fixes) each, as one batched fleet: one TwinGroup per model (``model``:
     auto, kinematic or otter, for every log), each log with ``hull`` or, with ``learn_s``, the
     hull learned from its own first seconds, judged in the water's current found from the
-    turns where ``current`` is enabled (docs/design.md 3.1b). Per log, in order, its AnalysisResult, or the
-    ValueError that says why it could not be analyzed (no fix, no commands for the otter
-    model or for learning, no usable fix). ``progress(n)`` is told each group call's fixes."""
+    turns where ``current`` is enabled (docs/design.md 3.1b). Per log, in order, its
+    AnalysisResult, or the ValueError that says why it could not be analyzed (no fix, no
+    commands for the otter model or for learning, no usable fix). ``progress(n)`` is told each group call's fixes."""
     out: list = [None] * len(logs)
     prepared = {}  # model -> [(index, vessel, columns, hull, t0, calibration)]
     for i, (vessel, fixes) in enumerate(logs):

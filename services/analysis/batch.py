@@ -164,7 +164,8 @@ def run_logs(
             [log.rpm_meas if log.rpm_meas is not None else np.full((len(log), 2), np.nan) for log in logs]
         )
     from_s = np.full(n_logs, -math.inf) if judged_from_s is None else np.asarray(judged_from_s, dtype=float)
-    n_x = len(model.state_names) + len(CURRENT_NAMES)  # the filter's state, then the current it was judged in
+    n_state = len(model.state_names)
+    n_x = n_state + len(CURRENT_NAMES)  # the filter's state, then the current it was judged in
     out = {
         "accepted": np.zeros(total, bool),
         "t_s": np.zeros(total),
@@ -225,7 +226,7 @@ def run_logs(
         accepted[pos] = True
         t_out[pos] = fed.t_s
         status[pos] = fed.status
-        x[pos] = np.concatenate([fed.x, fed.current], axis=1)
+        x[pos, :n_state], x[pos, n_state:] = fed.x, fed.current
         loss[pos] = fed.loss
         loss_std[pos] = fed.loss_std
         side_excited[pos] = excited

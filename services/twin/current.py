@@ -3,17 +3,15 @@
 The twin's models move a hull through the water along its course, but GNSS measures motion
 over the ground: in a current c the ground velocity is v = U h + c, with U the speed through
 the water and h the unit heading. A vessel turning at a steady speed through the water traces
-a circle in velocity space centred on c: |v - c|^2 = U^2. Expanded, that is linear in the
-unknowns,
-
-    |v|^2 = 2 c . v + (U^2 - |c|^2):
-
-an exponentially weighted least-squares fit of the fixes' velocity vectors gives c and the
-covariance the fit's residuals imply. The fit needs no thrust, hull or loss, so it cannot
-mistake a failing propeller for a current; it needs the heading to change. On a straight leg
-its covariance is large and the current is held at what the last turns showed (at first 0:
-no current); and where the turns show it (S-turns, survey turns), a fit pinned to within
-``std_max_mps`` moves the current the twin uses towards it.
+a circle in velocity space centred on c: |v - c| = U. Taubin's circle fit over an
+exponentially weighted window of the fixes' velocity vectors (``_fit``, from ten running sums a
+vessel) gives c, and the residuals and the arc's geometry how well it is pinned. The fit needs
+no hull or loss, so it cannot mistake a failing propeller for a current; it needs the heading
+to change at one speed through the water (the thrust only tells it when that speed changed).
+On a straight leg it is not taken and the current is held at what the last turns showed (at
+first 0: no current); where the turns show it, a fit pinned to within ``std_max_mps`` moves the
+current the twin uses towards it. Off by default (``CurrentConfig.enabled``; docs/design.md 3.1b
+says why).
 
 The twin then judges each fix in the water's frame: velocity v - c (its length and direction
 are the speed and course through the water the models expect) and position less the drift the
@@ -79,30 +77,32 @@ def current_columns(capacity: int = 1) -> Columns:
 
 
 def to_water_frame(
-    cols: Columns, rows, t_s, north_m, east_m, sog_mps, cog_rad, thrust_n, cfg: CurrentConfig, min_speed_mps
+    cols: Columns, rows, t_s, north_m, east_m, sog_mps, cog_rad, thrust_n, loss, cfg: CurrentConfig, min_speed_mps
 ):
     """Add one fix to each of ``rows`` (distinct, in time order per row) and return its
-    (north_m, east_m, speed_mps, course_rad) in the water's frame and the current used (k, 2).
-    ``thrust_n``: the total thrust over the step the fix ends. Where it is not known (NaN: a
-    GNSS-only twin) nothing tells a change of speed from a current, so none is fitted and the
-    frame stays the ground's."""
+    north_m, east_m, speed_mps and course_rad in the water's frame, and the current used (k, 2).
+    ``thrust_n`` (k, 2): the propellers' thrust over the step the fix ends, and ``loss`` (k, 2)
+    their losses as the twin knows them: what they deliver sets the speed through the water
+    (an autopilot compensating a loss commands more for the same speed). Without the thrust
+    (None: a GNSS-only twin) nothing tells a change of speed from a current, so none is fitted
+    and the frame stays the ground's, as it does when the config is not enabled."""
     k = len(rows)
-    out = np.empty((k, 4))
     current = np.zeros((k, 2))
     if not cfg.enabled:
-        out[:, 0], out[:, 1], out[:, 2], out[:, 3] = north_m, east_m, sog_mps, cog_rad
-        return out, current
+        return north_m, east_m, sog_mps, cog_rad, current
+    delivered = np.full(k, np.nan) if thrust_n is None else ((1.0 - loss) * thrust_n).sum(axis=1)
+    out = np.empty((k, 4))
     limits = (cfg.window_s, cfg.std_max_mps, cfg.smooth_s, cfg.max_mps, cfg.min_samples, float(min_speed_mps))
     regime = (cfg.regime_change, cfg.thrust_tau_s, cfg.explained_min)
     _update_rows(
         *(cols.sums, cols.t, cols.thrust, cols.thrust_ref, cols.current, cols.drift),
         contiguous(rows, np.intp),
-        *(contiguous(v) for v in (t_s, north_m, east_m, sog_mps, cog_rad, thrust_n)),
+        *(contiguous(v) for v in (t_s, north_m, east_m, sog_mps, cog_rad, delivered)),
         *limits,
         *regime,
         *(out, current),
     )
-    return out, current
+    return out[:, 0], out[:, 1], out[:, 2], out[:, 3], current
 
 
 @numba.njit(cache=True, error_model="numpy")

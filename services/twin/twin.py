@@ -289,15 +289,11 @@ class TwinGroup:
         north, east = geodetic_to_ne_m(lat_deg[ok], lon_deg[ok], cols.lat0[s], cols.lon0[s], cols.h0[s], cfg.flat_earth)
         # judged in the water's frame: speed and course through the water, positions less the drift
         thrust = take_mean_thrust(self.shafts, s, t, hull) if self.otter else None
-        water, current = to_water_frame(
+        north, east, speed, course_rad, current = to_water_frame(
             *(self.current, s, t, north, east, sog_mps[ok], np.radians(cog_deg[ok])),
-            # the thrust the propellers deliver as the twin knows them, which sets the speed through
-            # the water (an autopilot compensating a loss commands more for the same speed)
-            np.full(len(s), np.nan) if thrust is None else ((1.0 - self.bank.theta[s]) * thrust).sum(axis=1),
-            *(cfg.current, cfg.inputs.min_speed_mps),
+            *(thrust, self.bank.theta[s] if self.otter else None, cfg.current, cfg.inputs.min_speed_mps),
         )
-        north, east, speed = water[:, 0], water[:, 1], water[:, 2]
-        a, r, course, low_speed, restarted = update_inputs(self.inputs, s, t, speed, water[:, 3], cfg.inputs)
+        a, r, course, low_speed, restarted = update_inputs(self.inputs, s, t, speed, course_rad, cfg.inputs)
         u = (
             thrust
             if self.otter
