@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.alerting.quiet import quiet, quiet_one
+from services.alerting.quiet import quiet
 from services.alerting.rule import AlertTracker, default_rules, judge_estimate
 from services.analysis.batch import merged_calls
 from services.analysis.progress import Progress
@@ -215,4 +215,3 @@ def test_quiet_only_below_every_threshold_at_rest():
     rest = np.array([True, True, True, True, False])
     assert quiet(rest, loss, 0.15).tolist() == [True, False, True, False, False]
     assert not quiet(rest, loss, 0.0).any()
-    assert [quiet_one(bool(r), *row.tolist(), 0.15) for r, row in zip(rest, loss)] == [True, False, True, False, False]

@@ -8,7 +8,7 @@ import pytest
 from services.twin.columns import Columns
 from services.twin.inputs import GnssInputEstimator, InputConfig, input_columns, update_inputs
 from services.twin.otter_params import OtterParams
-from services.twin.shafts import set_command, shaft_columns, take_mean_thrust
+from services.twin.shafts import fix_shafts, set_command, shaft_columns
 from services.twin.thrust import RPM_PER_RADPS, thrust_n
 from services.twin.twin import HULL_FIELDS
 
@@ -74,9 +74,9 @@ def test_the_mean_thrust_under_a_step_command_is_the_exact_integral_per_row():
     hull, rows = hulls(light, heavy), np.arange(2)
     cols = shaft_columns(2)
     set_command(cols, rows, np.array([0.0, 0.0]), np.full((2, 2), 400.0), hull)
-    take_mean_thrust(cols, rows, np.array([1.0, 1.0]), hull)  # the fix at 1 s: steady so far
+    fix_shafts(cols, rows, np.array([1.0, 1.0]), hull)  # the fix at 1 s: steady so far
     set_command(cols, rows, np.array([1.0, 1.0]), np.array([[900.0, 400.0], [900.0, 400.0]]), hull)
-    u = take_mean_thrust(cols, rows, np.array([1.3, 1.3]), hull)
+    u = fix_shafts(cols, rows, np.array([1.3, 1.3]), hull)
     for row, params in enumerate((light, heavy)):
         s = np.linspace(0.0, 0.3, 300_001)
         n0, n1 = 400.0 / RPM_PER_RADPS, 900.0 / RPM_PER_RADPS
@@ -90,7 +90,7 @@ def test_a_message_older_than_the_shafts_clock_moves_nothing():
     hull, rows = hulls(OtterParams()), np.arange(1)
     cols = shaft_columns(1)
     set_command(cols, rows, np.array([2.0]), np.full((1, 2), 600.0), hull)
-    take_mean_thrust(cols, rows, np.array([3.0]), hull)
+    fix_shafts(cols, rows, np.array([3.0]), hull)
     speed = cols.speed.copy()
     set_command(cols, rows, np.array([2.5]), np.full((1, 2), 0.0), hull)  # late: in force from now on
     assert cols.speed.tolist() == speed.tolist() and cols.t[0] == 3.0
@@ -105,12 +105,98 @@ def test_a_measured_shaft_speed_replaces_the_lag_models_at_its_time():
     hull, rows = hulls(params), np.arange(1)
     cols = shaft_columns(1)
     set_command(cols, rows, np.array([0.0]), np.full((1, 2), 900.0), hull)
-    take_mean_thrust(cols, rows, np.array([1.0]), hull)  # the fix at 1 s
+    fix_shafts(cols, rows, np.array([1.0]), hull)  # the fix at 1 s
     set_command(cols, rows, np.array([1.0]), np.full((1, 2), 900.0), hull, np.array([[600.0, np.nan]]))
     assert (cols.speed[0] * RPM_PER_RADPS).tolist() == pytest.approx([600.0, 900.0])
-    u = take_mean_thrust(cols, rows, np.array([1.2]), hull)
+    u = fix_shafts(cols, rows, np.array([1.2]), hull)
     s = np.linspace(0.0, 0.2, 200_001)
     n = (900.0 + (600.0 - 900.0) * np.exp(-s / params.shaft_tau_s)) / RPM_PER_RADPS
     assert u[0, 0] == pytest.approx(np.trapezoid(thrust_n(n, params.k_fwd, params.k_rev), s) / 0.2, rel=1e-8)
     set_command(cols, rows, np.array([1.1]), np.full((1, 2), 900.0), hull, np.array([[0.0, 0.0]]))  # late
     assert cols.t[0] == 1.2 and (cols.speed[0] * RPM_PER_RADPS).min() > 600.0
+
+
+def awkward_voyage():
+    """A simulated otter voyage (S-turns in a moderate sea, a port loss at 100 s) with what a
+    vessel also sends: refused fixes (non-finite, repeated time, out of range, a bad command),
+    a gap past the inputs' max_gap_s, and a receiver clock that steps back an hour for good."""
+    from services.sim.receiver import RECEIVERS
+    from services.sim.scenarios import parse_fault, s_turn_path
+    from services.sim.sea import SEA_STATES
+    from services.sim.simulator import SimConfig, simulate
+
+    log = simulate(
+        SimConfig(
+            waypoints=s_turn_path(length_m=500.0),
+            duration_s=240.0,
+            faults=[parse_fault("port:0.3@100")],
+            sea=SEA_STATES["moderate"],
+            gnss=RECEIVERS["typical"],
+            seed=4,
+        )
+    )
+    cols = np.stack([log[c] for c in ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")], axis=1)
+    rpm = np.stack([log["port_rpm_cmd"], log["stbd_rpm_cmd"]], axis=1)
+    keep = (cols[:, 0] - cols[0, 0] < 60.0) | (cols[:, 0] - cols[0, 0] > 68.0)  # an 8 s gap
+    cols, rpm = cols[keep], rpm[keep]
+    cols[700:, 0] -= 3600.0  # the clock steps back: refused, then restarted
+    cols[50, 1] = np.nan
+    cols[51, 0] = cols[49, 0]
+    cols[52, 3] = 99.0
+    rpm[53, 0] = 5000.0
+    return cols, rpm
+
+
+@pytest.mark.parametrize("model", ["otter", "kinematic"])
+def test_a_log_fed_in_one_call_or_in_chunks_equals_one_fix_a_call(model):
+    """TwinGroup.feed takes a vessel's rows in order: a whole log in one call, in chunks, or
+    interleaved with another vessel's, gives what one fix a call gives, fix for fix."""
+    from services.twin.twin import TwinConfig, TwinGroup
+
+    cols, rpm = awkward_voyage()
+    n = len(cols)
+    commands = model == "otter"
+
+    def run(chunks, vessels=1):
+        group = TwinGroup(TwinConfig(model=model))
+        slots = np.array([group.add(OtterParams()) for _ in range(vessels)])
+        fed = []
+        for rows in chunks:
+            s = slots[rows % vessels]
+            k = rows // vessels
+            out = group.feed(s, *cols[k].T, commands=(rpm[k], np.ones(len(k), bool)) if commands else None)
+            fed.append((rows, out))
+        return group, fed
+
+    def columns(fed, vessel=0, vessels=1):
+        names = ("t_s", "status", "x", "theta", "theta_std", "excitation", "excited", "u", "loss", "side_excited")
+        rows = {name: [] for name in names + ("reason",)}
+        for batch_rows, out in fed:
+            mine = batch_rows % vessels == vessel
+            acc = np.zeros(len(batch_rows), bool)
+            acc[out.accepted] = True
+            rows["reason"] += [r for r, m in zip(out.reason, mine) if m]
+            for name in names:
+                rows[name].append(getattr(out, name)[mine[acc]])
+        return {k: (v if k == "reason" else np.concatenate(v)) for k, v in rows.items()}
+
+    alone_group, alone = run([np.array([k]) for k in range(n)])
+    want = columns(alone)
+    assert want["reason"].count(None) < n - 20 and alone_group.cols.clock_restarts[0] == 1
+    assert alone_group.cols.resets[0] == 0 and (want["status"] == 1).sum() > n // 2
+    assert {"non_finite", "repeated_timestamp", "sog_out_of_range", "out_of_order"} <= set(want["reason"])
+    cases = {
+        "one call": ([np.arange(n)], 1),
+        "chunks": (np.array_split(np.arange(n), 7), 1),
+        "two vessels interleaved": ([np.arange(2 * n)], 2),
+    }
+    for case, (chunks, vessels) in cases.items():
+        group, fed = run(chunks, vessels)
+        for vessel in range(vessels):
+            got = columns(fed, vessel, vessels)
+            assert got["reason"] == want["reason"], case
+            for name, value in want.items():
+                if name != "reason":
+                    np.testing.assert_array_equal(got[name], value, err_msg=f"{case}: {name}")
+            assert group.rejections[vessel] == alone_group.rejections[0], case
+            assert group.cols.clock_restarts[vessel] == 1, case

@@ -8,7 +8,8 @@ the typical receiver, a port fault on every other log) and cached in a temp dire
 one JSON object: per case the fixes, logs, wall and CPU seconds of the analysis (reading the
 CSVs apart, ``read_s``), fixes per wall and per CPU second, the share of the analysis spent
 inside the twin (``TwinGroup.feed`` and ``command``), the load average before and after, and
-the target (20 000 fixes/s for one log, 200 000 batched) with whether it was met.
+the target (20 000 fixes/s for one log, 200 000 batched) with whether it was met; and apart
+from the cases, the CPU of loading the compiled loops (``warm_up_cpu_s``, once a process).
 """
 
 import argparse
@@ -26,6 +27,7 @@ from services.profile import load_profile
 from services.sim.receiver import RECEIVERS
 from services.sim.scenarios import parse_fault, s_turn_path
 from services.sim.simulator import LOG_COLUMNS, SimConfig, simulate_fleet
+from services.twin.fleet import warm_up
 from services.twin.otter_params import OtterParams
 from services.twin.twin import TwinGroup
 
@@ -134,6 +136,9 @@ def main() -> None:
     parser.add_argument("--skip-single", action="store_true")
     args = parser.parse_args()
     cache = Path(args.cache)
+    cpu0 = time.process_time()
+    warm_up()  # the compiled loops loaded once a process (the CLI pays it on its first call), reported apart
+    warm_up_cpu_s = time.process_time() - cpu0
     cases = []
     if not args.skip_single:
         cases.append(run_case("single", simulated_logs(cache, 1, args.fixes / RATE_HZ)))
@@ -143,6 +148,7 @@ def main() -> None:
         json.dumps(
             {
                 **describe(),
+                "warm_up_cpu_s": round(warm_up_cpu_s, 3),
                 "cases": cases,
             },
             indent=2,

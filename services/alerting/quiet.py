@@ -36,8 +36,3 @@ def quiet(rest: np.ndarray, loss: np.ndarray, lowest: float) -> np.ndarray:
     if lowest <= 0.0:
         return np.zeros(len(rest), bool)
     return rest & (loss.max(axis=1) < lowest)
-
-
-def quiet_one(rest: bool, port_loss: float, stbd_loss: float, lowest: float) -> bool:
-    """``quiet`` for one estimate, on floats."""
-    return rest and lowest > 0.0 and port_loss < lowest and stbd_loss < lowest

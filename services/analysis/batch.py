@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.messages import Alert
-from services.alerting.quiet import at_rest, lowest_threshold, quiet, quiet_one
+from services.alerting.quiet import at_rest, lowest_threshold, quiet
 from services.alerting.rule import AlertTracker, default_rules, judge_estimate
 from services.twin.estimate_message import fault_estimate
 from services.twin.otter_params import OtterParams
@@ -31,6 +31,7 @@ from services.twin.thrust import SIDES
 from services.twin.twin import CURRENT_NAMES, STATUSES, TwinConfig, TwinGroup
 
 STEP_S = 0.2  # the merge step: the fastest receiver's period
+CHUNK_FIXES = 4096  # fixes a group call when logs go whole: the call's fixed cost is nothing beside them
 FIX_FIELDS = ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")
 
 
@@ -181,46 +182,42 @@ def run_logs(
     trackers = [[AlertTracker(rule) for rule in rules] for _ in logs]
     transitions: list[list[Alert]] = [[] for _ in logs]
     rest = np.ones(n_logs, bool)
-    rest_one = True  # a fleet of one's rest[0], as a bool
     lowest = lowest_threshold(rules)
     name = model.name
     accepted, t_out, status, x, loss, loss_std, side_excited, side_excitation, judged_out = out.values()
-    ones = np.ones(max(1, n_logs), bool)
-    if n_logs == 1:  # a fleet of one: its fixes in order, one a call, as slices (no gathering)
-        zero = np.zeros(1, dtype=np.intp)
-        schedule = ((zero, slice(k, k + 1)) for k in range(total))
+    log_of = np.repeat(np.arange(n_logs), lengths)
+    measured = np.isfinite(meas).any(axis=1) if has_meas else None
+    if config.current.enabled:  # one fix a vessel a call (TwinGroup.feed)
+        calls = ((sel, starts[sel] + k) for sel, k in merged_calls([log.t_s for log in logs], step_s))
     else:
-        schedule = ((sel, starts[sel] + k) for sel, k in merged_calls([log.t_s for log in logs], step_s))
-    for sel, pos in schedule:
-        if has_meas:
-            m = meas[pos]
-            measured = np.isfinite(m).any(axis=1)
-            if measured.any():
-                at = np.flatnonzero(measured)
-                reasons = group.command(slots[sel[at]], t_all[pos][at], rpm[pos][at], m[at])
-                refused = at[[r is not None for r in reasons]]
-                if len(refused):  # a refused command: its fix does not go in (counted by the group)
-                    keep = np.ones(len(sel), bool)
-                    keep[refused] = False
-                    if not keep.any():
-                        continue
-                    sel, pos = sel[keep], _index(pos)[keep]
+        calls = ((log_of[pos], pos) for pos in _chunks(total, measured))
+    for sel, pos in calls:
+        if has_meas and measured[pos].any():  # first the commands with measured shaft speeds
+            at = np.flatnonzero(measured[pos])  # (a whole log's call has one, its first row)
+            reasons = group.command(slots[sel[at]], t_all[pos[at]], rpm[pos[at]], meas[pos[at]])
+            refused = at[[r is not None for r in reasons]]
+            if len(refused):  # a refused command: its fix does not go in (counted by the group)
+                keep = np.ones(len(sel), bool)
+                keep[refused] = False
+                if not keep.any():
+                    continue
+                sel, pos = sel[keep], pos[keep]
         fed = group.feed(
-            slots if n_logs == 1 else slots[sel],
+            slots[sel],
             t_all[pos],
             lat[pos],
             lon[pos],
             sog[pos],
             cog[pos],
-            commands=(rpm[pos], ones[: len(sel)]) if otter else None,
+            commands=(rpm[pos], np.ones(len(pos), bool)) if otter else None,
         )
         if progress is not None:
-            progress(len(sel))
+            progress(len(pos))
         acc = fed.accepted
         if len(acc) < len(sel):  # some refused: only the accepted rows go on
             if not len(acc):
                 continue
-            sel, pos = sel[acc], _index(pos)[acc]
+            sel, pos = sel[acc], pos[acc]
         judged = fed.t_s >= from_s[sel]
         excited = fed.side_excited & judged[:, None]
         accepted[pos] = True
@@ -232,34 +229,23 @@ def run_logs(
         side_excited[pos] = excited
         side_excitation[pos] = fed.side_excitation
         judged_out[pos] = judged
-        if n_logs == 1:
-            port_loss, stbd_loss = fed.loss[0].tolist()
-            if quiet_one(rest_one, port_loss, stbd_loss, lowest):
-                continue
-            need = np.zeros(1, dtype=np.intp)
-        else:
-            need = np.flatnonzero(~quiet(rest[sel], fed.loss, lowest))
-            if not len(need):
-                continue
-        columns = (fed.t_s, fed.status, fed.loss, fed.loss_std, excited, fed.side_excitation, judged, sel)
-        t_l, status_l, loss_l, std_l, excited_l, excitation_l, judged_l, sel_l = (c.tolist() for c in columns)
-        for j in need.tolist():
-            i = sel_l[j]
-            estimate = fault_estimate(
-                vessels[i],
-                t_l[j],
-                name,
-                STATUSES[status_l[j]],
-                loss_l[j],
-                std_l[j],
-                excited_l[j],
-                excitation_l[j],
-                judged=judged_l[j],
-            )
-            alerts = judge_estimate(trackers[i], estimate)
-            if alerts:
-                transitions[i] += alerts
-            rest[i] = rest_one = at_rest(trackers[i])
+        loud = ~quiet(np.ones(len(pos), bool), fed.loss, lowest)  # judged even at rest
+        if not loud.any() and rest[sel].all():
+            continue
+        columns = (fed.t_s, fed.status, fed.loss, fed.loss_std, excited, fed.side_excitation, judged)
+        cuts = np.flatnonzero(np.diff(sel)) + 1  # sel is in log order: a run of rows a log
+        for a, b in zip([0, *cuts.tolist()], [*cuts.tolist(), len(sel)]):
+            i = int(sel[a])
+            rows = None
+            for j in _judged_rows(loud[a:b], rest, i):
+                if rows is None:  # as floats, for the run's rows from the first judged one
+                    rows, first = [c[a + j : b].tolist() for c in columns], j
+                t_s, code, *pairs, judged_j = (r[j - first] for r in rows)
+                estimate = fault_estimate(vessels[i], t_s, name, STATUSES[code], *pairs, judged=judged_j)
+                alerts = judge_estimate(trackers[i], estimate)
+                if alerts:
+                    transitions[i] += alerts
+                rest[i] = at_rest(trackers[i])
     level = group.side_excitation(group.bank.excitation[slots]) if n_logs else np.zeros((0, 2))
     runs = []
     for i, (start, n) in enumerate(zip(starts.tolist(), lengths.tolist())):
@@ -280,8 +266,30 @@ def run_logs(
     return runs
 
 
-def _index(pos) -> np.ndarray:
-    return np.arange(pos.start, pos.stop) if isinstance(pos, slice) else pos
+def _chunks(total: int, measured: np.ndarray | None, size: int = CHUNK_FIXES):
+    """The flat positions of each group call when logs go whole: CHUNK_FIXES rows at a time,
+    a call starting at each fix with measured shaft speeds (its command goes first)."""
+    starts = np.arange(0, total, size)
+    if measured is not None:
+        starts = np.union1d(starts, np.flatnonzero(measured))
+    for a, b in zip(starts.tolist(), [*starts[1:].tolist(), total]):
+        yield np.arange(a, b)
+
+
+def _judged_rows(loud: np.ndarray, rest: np.ndarray, i: int):
+    """The rows of log i's run (in order) that its trackers must judge: every row while they
+    are not at rest (``rest[i]``, which judging a row updates), and the ``loud`` ones when
+    they are (a quiet row cannot move a tracker at rest: services.alerting.quiet)."""
+    loud_rows = np.flatnonzero(loud)
+    j, n = 0, len(loud)
+    while j < n:
+        if rest[i]:
+            k = int(np.searchsorted(loud_rows, j))
+            if k == len(loud_rows):
+                return
+            j = int(loud_rows[k])
+        yield j
+        j += 1
 
 
 def estimate_of(run: LogRun, j: int, model: str, **context):

@@ -107,12 +107,17 @@ class AekfConfig:
 
 @dataclass(frozen=True, slots=True)
 class StepResult:
-    """Per stepped vessel, in the order of the ``slots`` given to ``step``."""
+    """Per row of a ``step``, in the order of the ``slots`` given to it; the filter's arrays
+    as that row left them (a vessel stepping twice has a row for each step)."""
 
     excited: np.ndarray  # (k, p) bool: theta directions this step could see
     frozen: np.ndarray  # (k,) bool: theta and S were held (no direction excited)
     reset: np.ndarray  # (k,) bool: the step went non-finite and the vessel was reset
     innovation: np.ndarray  # (k, m): y - C xbar (predictive) or y - C xhat (paper), wrapped
+    x: np.ndarray  # (k, n)
+    theta: np.ndarray  # (k, p)
+    theta_std: np.ndarray  # (k, p)
+    excitation: np.ndarray  # (k, p)
 
 
 SYMMETRIC = ("P", "J", "Q", "R")  # stored whole, traced from the upper triangle
@@ -303,6 +308,22 @@ class AekfBank:
         self.active = np.zeros(self._buf.shape[1], dtype=bool)
         self._bind()
         self._compile()
+        self._start_over_rows(n, p, m)
+
+    def _start_over_rows(self, n: int, p: int, m: int) -> None:
+        """A vessel's fresh column (P0, J0 = S0^-1, Q0, R0, the rest 0), the rows a reset sets
+        from it (all but the hull), the rows a restart does (x, P, Ups), the measured states'
+        rows, the rows a step reports, and what a step that did not run reports (``_RESULTS``)."""
+        rows = {name: np.arange(r.start, r.stop) for name, r, _ in self._fields}
+        self._fresh = np.zeros(self._buf.shape[0])
+        for name, value in (("P", self._p0), ("J", self._j0), ("Q", self._q0), ("R", self._r0)):
+            self._fresh[rows[name]] = value.ravel()
+        self._reset_rows = np.concatenate([r for name, r in rows.items() if name != "hull"])
+        self._restart_rows = np.concatenate([rows["x"], rows["P"], rows["Ups"]])
+        self._x_rows = rows["x"][:m]
+        self._report = {name: rows[name] for name in ("x", "theta", "J", "excitation")}
+        self._report_rows = np.concatenate(list(self._report.values()))
+        self._blank = np.array([np.nan] * m + [0.0] * p + [1.0, 1.0])  # no innovation, frozen, finite
 
     def _bind(self) -> None:
         """Set ``self.<name>`` to views of the buffer, (capacity, *shape), for every array."""
@@ -394,23 +415,19 @@ class AekfBank:
     def reset(self, slot: int, y0: np.ndarray, theta0: np.ndarray | None = None) -> None:
         """Restart one vessel from a measurement; ``theta0`` warm-starts the fault estimate.
         The vessel keeps its hull."""
-        hull = self.hull[slot].copy()
-        self._buf[:, slot] = 0.0
-        self.hull[slot] = hull
-        self.restart_state(slot, y0)
-        self.theta[slot] = 0.0 if theta0 is None else theta0
-        self.J[slot] = self._j0
-        self.Q[slot] = self._q0
-        self.R[slot] = self._r0
+        self._start_over(slot, self._reset_rows, y0)
+        if theta0 is not None:
+            self.theta[slot] = theta0
 
     def restart_state(self, slot: int, y0: np.ndarray) -> None:
         """Re-initialise the state (x, P, Ups) from a measurement, keeping what the filter has
         learned about the faults (theta, S, the adapted Q and R): after a long gap the motion
-        is unknown, the propellers are not."""
-        self.x[slot] = 0.0
+        is unknown, the propellers are not. (``step`` does this for a row it is told restarts.)"""
+        self._start_over(slot, self._restart_rows, y0)
+
+    def _start_over(self, slot: int, rows: np.ndarray, y0) -> None:
+        self._buf[rows, slot] = self._fresh[rows]
         self.x[slot, : self.m] = np.nan_to_num(np.asarray(y0, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
-        self.P[slot] = self._p0
-        self.Ups[slot] = 0.0
 
     def S(self, slots) -> np.ndarray:
         """The paper's S = J^-1 for the given slots, (k, p, p)."""
@@ -418,32 +435,41 @@ class AekfBank:
 
     def theta_std(self, slots) -> np.ndarray:
         """1-sigma of theta: with forgetting, Cov(theta) ~ S / (1 + lambda) at equilibrium."""
-        return np.sqrt(np.diagonal(self.S(slots), axis1=1, axis2=2) / (1.0 + self.config.lam))
+        return self._std_of(self.J[np.atleast_1d(slots)])
+
+    def _std_of(self, J: np.ndarray) -> np.ndarray:
+        return np.sqrt(np.diagonal(_inv_sym(J), axis1=1, axis2=2) / (1.0 + self.config.lam))
 
     # --- the recursion ------------------------------------------------------------------
-    def step(self, slots, y: np.ndarray, u: np.ndarray, dt_s: np.ndarray, r_extra=None) -> StepResult:
-        """One AEKF step for the vessels in ``slots`` (each once) with measurements y (k, m),
-        inputs u (k, p) and time since their last step dt (k,); ``r_extra`` (k, m) is variance
-        these fixes add to R's diagonal (0 when None). The compiled program reads and writes
-        each vessel's buffer column in place."""
+    def step(self, slots, y: np.ndarray, u: np.ndarray, dt_s: np.ndarray, r_extra=None, restart=None) -> StepResult:
+        """One AEKF step a row, in row order, for the vessels in ``slots`` (a vessel may step
+        more than once) with measurements y (k, m), inputs u (k, p) and time since their last
+        step dt (k,); ``r_extra`` (k, m) is variance these fixes add to R's diagonal (0 when
+        None); a row with ``restart`` (k,) is not stepped but restarts its state from y
+        (``restart_state``). The compiled program reads and writes each vessel's buffer
+        column in place; a step that goes non-finite starts its vessel again from its
+        measurement (``reset``), unjudged."""
         slots = compiled.contiguous(np.reshape(slots, -1), np.intp)
         k, m, p = len(slots), self.m, self.p
         y = compiled.contiguous(np.reshape(y, (k, m)))
         u = compiled.contiguous(np.reshape(u, (k, p)))
         dt = compiled.contiguous(np.reshape(dt_s, k))
         extra = np.zeros((k, m)) if r_extra is None else compiled.contiguous(np.reshape(r_extra, (k, m)))
+        restart = np.zeros(k, bool) if restart is None else compiled.contiguous(restart, bool)
         out = np.empty((k, m + p + 2))  # innovation, excited, frozen, finite (_RESULTS)
-        self._kernel(self._buf, slots, y, extra, u, dt, out)
-        finite = out[:, m + p + 1] != 0.0
-        if not finite.all():  # a non-finite vessel starts again from its measurement, unjudged
-            for i in np.flatnonzero(~finite):
-                self.reset(int(slots[i]), y[i])
-            out[~finite, :m], out[~finite, m : m + p], out[~finite, m + p] = np.nan, 0.0, 1.0
+        report = np.empty((k, len(self._report_rows)))
+        rows = (self._restart_rows, self._reset_rows, self._x_rows, self._blank, self._report_rows)
+        self._kernel(self._buf, slots, y, extra, u, dt, restart, self._fresh, *rows, out, report)
+        x, theta, J, excitation = np.split(report, np.cumsum([len(r) for r in self._report.values()])[:-1], axis=1)
         return StepResult(
             excited=out[:, m : m + p] != 0.0,
             frozen=out[:, m + p] != 0.0,
-            reset=~finite,
+            reset=out[:, m + p + 1] == 0.0,
             innovation=out[:, :m],
+            x=x,
+            theta=theta,
+            theta_std=self._std_of(J.reshape(k, p, p)),
+            excitation=excitation,
         )
 
 

@@ -34,12 +34,15 @@ MIN_FIX_GAP_S = 1e-6
 
 @numba.njit(cache=True)
 def fix_codes(
-    slots, fix, inputs_given, inputs, command_given, rpm, needs_command, commanded, t_last, behind, codes, restart
+    slots, fix, inputs_given, inputs, command_given, rpm, needs_command, commanded, t_last, behind, codes, restart, dt
 ):
-    """Per row i (vessel ``slots[i]``; ``fix[i]`` = t_s, lat, lon, sog, cog): ``codes[i]``, and
-    ``restart[i]`` where this fix restarts its vessel's clock. Counts each vessel's fixes older
-    than its last in a row (``behind``); ``needs_command``: a fix without a command in force is
-    refused (the otter model)."""
+    """Per row i in order (vessel ``slots[i]``, which may have several; ``fix[i]`` = t_s, lat,
+    lon, sog, cog): ``codes[i]``, ``restart[i]`` where this fix restarts its vessel's clock, and
+    for an accepted fix ``dt[i]``, the time since its vessel's last (NaN after none or a
+    restart), the fix then being its vessel's last (``t_last``). Counts each vessel's fixes
+    older than its last in a row (``behind``); ``needs_command``: a fix without a command in
+    force (``commanded``, which an accepted fix's own command sets) is refused (the otter
+    model)."""
     for i in range(slots.shape[0]):
         s = slots[i]
         t, lat, lon, sog, cog = fix[i, 0], fix[i, 1], fix[i, 2], fix[i, 3], fix[i, 4]
@@ -80,3 +83,8 @@ def fix_codes(
             elif needs_command and not command_given[i] and not commanded[s]:
                 code = 11
         codes[i] = code
+        if code == 0:
+            dt[i] = math.nan if restart[i] else t - t_last[s]
+            t_last[s] = t
+            if command_given[i]:
+                commanded[s] = True

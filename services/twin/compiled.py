@@ -55,6 +55,18 @@ def clip(v, lo, hi):
     return min(max(v, lo), hi)
 
 
+@numba.njit(inline="always")
+def start_over(buf, s, y, i, fresh, rows, x_rows, blank, out):
+    """Vessel s's ``rows`` back to their ``fresh`` values, its measured states from y[i]
+    (0 where not finite), out[i] blank."""
+    for r in rows:
+        buf[r, s] = fresh[r]
+    for j in range(x_rows.shape[0]):
+        buf[x_rows[j], s] = y[i, j] if np.isfinite(y[i, j]) else 0.0
+    for c in range(blank.shape[0]):
+        out[i, c] = blank[c]
+
+
 cos, sin, exp, expm1 = math.cos, math.sin, math.exp, math.expm1
 sqrt, isfinite, floor = np.sqrt, np.isfinite, np.floor  # NaN for a negative, as numpy gives
 
@@ -79,9 +91,15 @@ def use_source_keyed_cache() -> None:
 
 
 def kernel_source(program: Program, in_rows, out_rows, state: slice, results: tuple[str, ...], m: int, p: int) -> str:
-    """``step(buf, slots, y, r_extra, u, dt, out)``: for each i, vessel ``slots[i]``'s inputs
-    are rows ``in_rows`` of its buffer column then y[i], r_extra[i], u[i], dt[i]; its outputs
-    ``state`` go to rows ``out_rows``; the named ``results`` go to out[i], one column an entry."""
+    """``step(buf, slots, y, r_extra, u, dt, restart, fresh, restart_rows, reset_rows, x_rows,
+    blank, report_rows, out, report)``: for each i in order (a vessel may step several times), vessel
+    ``slots[i]``'s inputs are rows ``in_rows`` of its buffer column then y[i], r_extra[i], u[i],
+    dt[i]; its outputs ``state`` go to rows ``out_rows``; the named ``results`` go to out[i],
+    one column an entry, the last of them ``finite``. A row with ``restart[i]`` is not stepped:
+    its ``restart_rows`` take their ``fresh`` values and its measured states (``x_rows``) y[i].
+    A step that comes out non-finite sets its ``reset_rows`` so instead. Either way out[i] is
+    ``blank`` (its ``finite`` 0 after a reset). Then the ``report_rows`` of the column go to
+    report[i]."""
     names, lines, refs = program.statements()
     sources = [f"buf[{row}, s]" for row in in_rows]
     sources += [f"y[i, {j}]" for j in range(m)] + [f"r_extra[i, {j}]" for j in range(m)]
@@ -96,11 +114,24 @@ def kernel_source(program: Program, in_rows, out_rows, state: slice, results: tu
             column += 1
     head = [
         '@numba.njit(cache=True, error_model="numpy")',
-        "def step(buf, slots, y, r_extra, u, dt, out):",
+        "def step(",
+        "    buf, slots, y, r_extra, u, dt, restart, fresh, restart_rows, reset_rows, x_rows, blank, report_rows,",
+        "    out, report,",
+        "):",
         "    for i in range(slots.shape[0]):",
         "        s = slots[i]",
+        "        if restart[i]:",
+        "            start_over(buf, s, y, i, fresh, restart_rows, x_rows, blank, out)",
+        "        else:",
     ]
-    return _HEADER + "\n".join(head + [f"        {line}" for line in body]) + "\n"
+    tail = [
+        f"            if out[i, {column - 1}] == 0.0:",
+        "                start_over(buf, s, y, i, fresh, reset_rows, x_rows, blank, out)",
+        f"                out[i, {column - 1}] = 0.0",
+        "        for j in range(report_rows.shape[0]):",
+        "            report[i, j] = buf[report_rows[j], s]",
+    ]
+    return _HEADER + "\n".join(head + [f"            {line}" for line in body] + tail) + "\n"
 
 
 def _writable(directory: Path) -> Path:

@@ -86,9 +86,10 @@ def input_columns(capacity: int = 1) -> Columns:
     )
 
 
-def update_inputs(cols: Columns, rows: np.ndarray, t_s, sog_mps, cog_rad, cfg: InputConfig):
-    """Add one fix to each of ``rows`` (distinct, each fix after its row's last) and return
-    (a, r, course_rad, low_speed, restarted) per row, all arrays."""
+def update_inputs(cols: Columns, rows: np.ndarray, t_s, sog_mps, cog_rad, cfg: InputConfig, clear=None):
+    """Add a fix a row, in row order (a vessel may have several, each after its last), and
+    return (a, r, course_rad, low_speed, restarted) per row, all arrays. Where ``clear``, the
+    vessel's history starts over at the fix (its clock moved back)."""
     k = len(rows)
     a, r, course = np.empty(k), np.empty(k), np.empty(k)
     low_speed, restarted = np.empty(k, bool), np.empty(k, bool)
@@ -97,6 +98,7 @@ def update_inputs(cols: Columns, rows: np.ndarray, t_s, sog_mps, cog_rad, cfg: I
     _update_rows(
         *(cols.t, cols.speed, cols.course, cols.n, cols.a, cols.r, cols.held),
         contiguous(rows, np.intp),
+        np.zeros(k, bool) if clear is None else contiguous(clear, bool),
         *floats,
         *limits,
         *(a, r, course, low_speed, restarted),
@@ -114,6 +116,7 @@ def _update_rows(
     r,
     held,
     rows,
+    clear,
     t_s,
     sog,
     cog,
@@ -132,6 +135,8 @@ def _update_rows(
     """update_inputs' loop: each row's history shifts by one fix."""
     for i in range(rows.shape[0]):
         row = rows[i]
+        if clear[i]:
+            n[row], held[row] = 0, False
         restarted = n[row] == 0 or t_s[i] - t[row, 2] > max_gap_s
         low = sog[i] < min_speed
         # moving off a held course: it was never real, so differencing against it would invent

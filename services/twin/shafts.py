@@ -52,38 +52,77 @@ def _advance_row(n_cmd, speed, t, thrust_mean, thrust_time, row, t_s, k_fwd, k_r
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _set_row(n_cmd, commanded, speed, t, thrust_mean, thrust_time, row, t_s, rpm, rpm_meas, k_fwd, k_rev, n_max, tau_s):
+    """One command (rpm, (2,); measured speeds rpm_meas, NaN where not) in force on row from t_s on."""
+    if not commanded[row]:  # the first command we hear of: take the shafts as settled on it
+        for side in range(2):
+            speed[row, side] = min(max(rpm[side] / RPM_PER_RADPS, -n_max), n_max)
+        t[row] = t_s
+    elif t_s > t[row]:
+        _advance_row(n_cmd, speed, t, thrust_mean, thrust_time, row, t_s, k_fwd, k_rev, tau_s)
+    for side in range(2):
+        # a measured speed replaces the lag model's at that instant (an old one says nothing of now)
+        if np.isfinite(rpm_meas[side]) and t_s >= t[row]:
+            speed[row, side] = min(max(rpm_meas[side] / RPM_PER_RADPS, -n_max), n_max)
+        n_cmd[row, side] = min(max(rpm[side] / RPM_PER_RADPS, -n_max), n_max)
+    commanded[row] = True
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _take_row(n_cmd, commanded, speed, t, thrust_mean, thrust_time, row, t_s, k_fwd, k_rev, tau_s, u):
+    """Row's mean thrust since its last fix into u ((2,)); the integral starts over."""
+    if commanded[row] and t_s > t[row]:
+        _advance_row(n_cmd, speed, t, thrust_mean, thrust_time, row, t_s, k_fwd, k_rev, tau_s)
+    for side in range(2):
+        if thrust_time[row] > 0.0:
+            u[side] = thrust_mean[row, side]
+        else:
+            u[side] = thrust_n(speed[row, side], k_fwd, k_rev)
+        thrust_mean[row, side] = 0.0
+    thrust_time[row] = 0.0
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _set_commands(
     n_cmd, commanded, speed, t, thrust_mean, thrust_time, rows, t_s, rpm, rpm_meas, k_fwd, k_rev, n_max, tau_s
 ):
     for i in range(rows.shape[0]):
-        row = rows[i]
-        if not commanded[row]:  # the first command we hear of: take the shafts as settled on it
-            for side in range(2):
-                speed[row, side] = min(max(rpm[i, side] / RPM_PER_RADPS, -n_max[i]), n_max[i])
-            t[row] = t_s[i]
-        elif t_s[i] > t[row]:
-            _advance_row(n_cmd, speed, t, thrust_mean, thrust_time, row, t_s[i], k_fwd[i], k_rev[i], tau_s[i])
-        for side in range(2):
-            # a measured speed replaces the lag model's at that instant (an old one says nothing of now)
-            if np.isfinite(rpm_meas[i, side]) and t_s[i] >= t[row]:
-                speed[row, side] = min(max(rpm_meas[i, side] / RPM_PER_RADPS, -n_max[i]), n_max[i])
-            n_cmd[row, side] = min(max(rpm[i, side] / RPM_PER_RADPS, -n_max[i]), n_max[i])
-        commanded[row] = True
+        state = (n_cmd, commanded, speed, t, thrust_mean, thrust_time)
+        _set_row(*state, rows[i], t_s[i], rpm[i], rpm_meas[i], k_fwd[i], k_rev[i], n_max[i], tau_s[i])
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _take_mean_thrust(n_cmd, commanded, speed, t, thrust_mean, thrust_time, rows, t_s, k_fwd, k_rev, tau_s, u):
+def _fix_rows(
+    n_cmd,
+    commanded,
+    speed,
+    t,
+    thrust_mean,
+    thrust_time,
+    rows,
+    t_s,
+    restart,
+    take,
+    given,
+    rpm,
+    k_fwd,
+    k_rev,
+    n_max,
+    tau_s,
+    u,
+):
+    """Per fix, in row order: a clock restart, the mean thrust (``take``) and the fix's own
+    command (``given``)."""
+    no_meas = np.full(2, np.nan)
     for i in range(rows.shape[0]):
+        state = (n_cmd, commanded, speed, t, thrust_mean, thrust_time)
         row = rows[i]
-        if commanded[row] and t_s[i] > t[row]:
-            _advance_row(n_cmd, speed, t, thrust_mean, thrust_time, row, t_s[i], k_fwd[i], k_rev[i], tau_s[i])
-        for side in range(2):
-            if thrust_time[row] > 0.0:
-                u[i, side] = thrust_mean[row, side]
-            else:
-                u[i, side] = thrust_n(speed[row, side], k_fwd[i], k_rev[i])
-            thrust_mean[row, side] = 0.0
-        thrust_time[row] = 0.0
+        if restart[i]:  # the clock moved back: the shafts' clock starts over, the integral empty
+            t[row], thrust_mean[row, 0], thrust_mean[row, 1], thrust_time[row] = t_s[i], 0.0, 0.0, 0.0
+        if take:
+            _take_row(*state, row, t_s[i], k_fwd[i], k_rev[i], tau_s[i], u[i])
+        if given[i]:
+            _set_row(*state, row, t_s[i], rpm[i], no_meas, k_fwd[i], k_rev[i], n_max[i], tau_s[i])
 
 
 def _state(cols: Columns) -> tuple:
@@ -104,15 +143,20 @@ def set_command(
     )
 
 
-def take_mean_thrust(cols: Columns, rows: np.ndarray, t_s: np.ndarray, hull) -> np.ndarray:
-    """u for the steps that end at t_s: the mean thrust (port, stbd) since each row's last fix
-    (the thrust now when no time has passed on the shafts' clock); the integral starts over."""
-    u = np.empty((len(rows), 2))
-    k_fwd, k_rev, tau = (contiguous(v) for v in (hull.k_fwd, hull.k_rev, hull.shaft_tau_s))
-    _take_mean_thrust(*_state(cols), contiguous(rows, np.intp), contiguous(t_s), k_fwd, k_rev, tau, u)
+def fix_shafts(cols: Columns, rows, t_s, hull, take: bool = True, restart=None, commands=None) -> np.ndarray:
+    """The shafts' work for fixes ``rows`` at t_s, a row at a time in order (a vessel may have
+    several): where ``restart``, the vessel's clock moved back and the shafts' clock starts over
+    at t_s, the integral empty; with ``take``, u for the step that ends at the fix, the mean
+    thrust (port, stbd) since the vessel's last fix (the thrust now when no time has passed on
+    the shafts' clock), the integral then starting over; ``commands`` = (rpm (k, 2), given
+    (k,)): the fix's own command, where given, in force from t_s on."""
+    k = len(rows)
+    u = np.empty((k, 2))
+    rpm, given = (np.zeros((k, 2)), np.zeros(k, bool)) if commands is None else commands
+    restart = np.zeros(k, bool) if restart is None else restart
+    k_fwd, k_rev, n_max, tau = (contiguous(v) for v in (hull.k_fwd, hull.k_rev, hull.n_max_radps, hull.shaft_tau_s))
+    flags = contiguous(restart, bool), take, contiguous(given, bool)
+    _fix_rows(
+        *_state(cols), contiguous(rows, np.intp), contiguous(t_s), *flags, contiguous(rpm), k_fwd, k_rev, n_max, tau, u
+    )
     return u
-
-
-def restart_clock(cols: Columns, rows: np.ndarray, t_s: np.ndarray) -> None:
-    """The vessel's clock moved back: the shafts' clock starts over at t_s, the integral empty."""
-    cols.t[rows], cols.thrust_mean[rows], cols.thrust_time[rows] = t_s, 0.0, 0.0

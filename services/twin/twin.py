@@ -17,6 +17,7 @@ from dataclasses import dataclass, replace
 from types import SimpleNamespace
 from typing import Literal
 
+import numba
 import numpy as np
 
 from services.twin.aekf import AekfBank, AekfConfig
@@ -29,7 +30,7 @@ from services.twin.inputs import InputConfig, input_columns, saturate, update_in
 from services.twin.isolation import kinematic_side_losses
 from services.twin.models import MODELS, OtterModel
 from services.twin.otter_params import OtterParams
-from services.twin.shafts import restart_clock, set_command, shaft_columns, take_mean_thrust
+from services.twin.shafts import fix_shafts, set_command, shaft_columns
 from services.twin.thrust import SIDES
 
 Status = Literal["warming_up", "ok", "no_excitation", "reset", "hull_out_of_range"]
@@ -194,7 +195,6 @@ class TwinGroup:
         self.cols = Columns(
             t_last=(np.nan, float),
             behind=(0, np.int64),
-            started=(False, bool),
             fixes_since_start=(0, np.int64),
             t_start=(-np.inf, float),
             resets=(0, np.int64),
@@ -270,11 +270,13 @@ class TwinGroup:
         return reasons
 
     def feed(self, slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs=None, commands=None) -> FedFixes:
-        """Fixes (receiver time, WGS-84 position, speed and course over ground), one per slot.
-        ``inputs`` = (values (k, 2), given (k,)) overrides the kinematic model's GNSS-derived
-        (a, r); ``commands`` = (rpm (k, 2), given (k,)) is the propulsion command in force from
-        a fix on."""
-        code = self._validate(slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands)
+        """Fixes (receiver time, WGS-84 position, speed and course over ground), a row each,
+        taken in row order: a vessel may have several, each after its last (a whole log in one
+        call), except with the water's current on, whose fit takes the losses the vessel's last
+        step left (one fix a vessel a call then). ``inputs`` = (values (k, 2), given (k,))
+        overrides the kinematic model's GNSS-derived (a, r); ``commands`` = (rpm (k, 2), given
+        (k,)) is the propulsion command in force from a fix on."""
+        code, restart, dt = self._validate(slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands)
         reasons, details = self._refuse(
             slots,
             code,
@@ -282,18 +284,23 @@ class TwinGroup:
             lambda i: f"fix at t_s {t_s[i]} ({lat_deg[i]}, {lon_deg[i]}, {sog_mps[i]} m/s, {cog_deg[i]} deg)",
         )
         ok = np.flatnonzero(code == 0)
-        s, t = slots[ok], t_s[ok]
+        s, t, restart, dt = slots[ok], t_s[ok], restart[ok], dt[ok]
         cols, cfg, hull = self.cols, self.config, self._hull(s)
-        new = np.isnan(cols.lat0[s])  # no origin yet: the first fix is
-        cols.lat0[s[new]], cols.lon0[s[new]] = lat_deg[ok][new], lon_deg[ok][new]
-        north, east = geodetic_to_ne_m(lat_deg[ok], lon_deg[ok], cols.lat0[s], cols.lon0[s], cols.h0[s], cfg.flat_earth)
+        np.add.at(cols.clock_restarts, s[restart], 1)  # an event, not a refusal: the fix is taken
+        lat, lon = lat_deg[ok], lon_deg[ok]
+        self._set_origins(s, lat, lon)
+        north, east = geodetic_to_ne_m(lat, lon, cols.lat0[s], cols.lon0[s], cols.h0[s], cfg.flat_earth)
+        own = None if commands is None else (commands[0][ok], commands[1][ok])
+        thrust = fix_shafts(self.shafts, s, t, hull, self.otter, restart, own)
+        if cfg.current.enabled and len(np.unique(s)) < len(s):
+            raise ValueError("with the water's current on, a vessel takes one fix a call")
         # judged in the water's frame: speed and course through the water, positions less the drift
-        thrust = take_mean_thrust(self.shafts, s, t, hull) if self.otter else None
         north, east, speed, course_rad, current = to_water_frame(
             *(self.current, s, t, north, east, sog_mps[ok], np.radians(cog_deg[ok])),
-            *(thrust, self.bank.theta[s] if self.otter else None, cfg.current, cfg.inputs.min_speed_mps),
+            *(thrust if self.otter else None, self.bank.theta[s] if self.otter else None),
+            *(cfg.current, cfg.inputs.min_speed_mps),
         )
-        a, r, course, low_speed, restarted = update_inputs(self.inputs, s, t, speed, course_rad, cfg.inputs)
+        a, r, course, low_speed, started = update_inputs(self.inputs, s, t, speed, course_rad, cfg.inputs, restart)
         u = (
             thrust
             if self.otter
@@ -301,43 +308,35 @@ class TwinGroup:
         )
         r_extra = np.zeros((len(s), self.bank.m))
         r_extra[:, self._course_row] = self._course_extra_var(speed, low_speed)
-        if commands is not None:
-            given = commands[1][ok]
-            set_command(self.shafts, s[given], t[given], commands[0][ok][given], self._hull(s[given]))
         y = np.stack([north, east, speed, course], axis=1)
-        started = ~cols.started[s] | restarted
-        if started.any():
-            self.bank.restart_state(s[started], y[started])
-        cols.started[s] = True
-        cols.fixes_since_start[s] = np.where(started, 1, cols.fixes_since_start[s] + 1)
-        cols.t_start[s] = np.where(started, t, cols.t_start[s])
-        dt = t - cols.t_last[s]  # nan after no fix: only on a (re)start, which is not stepped
-        cols.t_last[s] = t
         return self._finish(reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull, current)
 
+    def _set_origins(self, s, lat_deg, lon_deg) -> None:
+        """A vessel without an origin takes its first fix's position."""
+        cols = self.cols
+        new = np.isnan(cols.lat0[s])
+        if new.any():
+            first, at = np.unique(s[new], return_index=True)
+            cols.lat0[first], cols.lon0[first] = lat_deg[new][at], lon_deg[new][at]
+
     def _validate(self, slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands):
-        """Code into FIX_REASONS per row (0: accepted; services.twin.checks). A fix that
+        """Code into FIX_REASONS per row (0: accepted; services.twin.checks), whether the fix
+        restarts its vessel's clock, and the time since its vessel's last fix. A fix that
         restarts its vessel's clock restarts its inputs and shafts too; the filter restarts
         its state on it, and what it learned of the faults stays."""
         k = len(slots)
         no = np.zeros(k, bool)
         fix = np.stack([t_s, lat_deg, lon_deg, sog_mps, cog_deg], axis=1)
-        codes, restart = np.empty(k, np.int64), np.empty(k, bool)
+        codes, restart, dt = np.empty(k, np.int64), np.empty(k, bool), np.full(k, np.nan)
         given_inputs, values = (no, fix[:, :2]) if inputs is None else (inputs[1], np.asarray(inputs[0], dtype=float))
         given, rpm = (no, fix[:, :2]) if commands is None else (commands[1], np.asarray(commands[0], dtype=float))
         cols = self.cols
         fix_codes(
             *(contiguous(slots, np.intp), fix, contiguous(given_inputs, bool), contiguous(values)),
             *(contiguous(given, bool), contiguous(rpm), self.otter),
-            *(self.shafts.commanded, cols.t_last, cols.behind, codes, restart),
+            *(self.shafts.commanded.copy(), cols.t_last, cols.behind, codes, restart, dt),
         )
-        if restart.any():
-            s = slots[restart]
-            cols.clock_restarts[s] += 1  # an event, not a refusal: this fix is taken
-            self.inputs.clear(s)
-            cols.t_last[s] = np.nan
-            restart_clock(self.shafts, s, t_s[restart])
-        return codes
+        return codes, restart, dt
 
     def _gnss_inputs(self, a, r, inputs) -> np.ndarray:
         """The kinematic model's u for the steps that end at these fixes: the GNSS-derived (a, r),
@@ -350,30 +349,26 @@ class TwinGroup:
         return np.where(inputs[1][:, None], supplied, u)
 
     def _finish(self, reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull, current) -> FedFixes:
-        """Step the fixes that continue a history and gather every accepted fix's estimate."""
+        """Step the fixes that continue a history, restart the others, and gather every
+        accepted fix's estimate."""
         bank, cols, cfg = self.bank, self.cols, self.config
-        status = np.zeros(len(s), np.int64)  # warming_up, also on a (re)start: nothing stepped
-        excited = np.zeros((len(s), bank.p), bool)
-        step = np.flatnonzero(~started)
-        if len(step):
-            ss = s[step]
-            result = bank.step(ss, y[step], u[step], dt[step], r_extra[step])
-            excited[step] = result.excited
-            reset = result.reset
-            cols.resets[ss[reset]] += 1
-            cols.fixes_since_start[ss[reset]], cols.t_start[ss[reset]] = 1, t[step][reset]
-            warm = (cols.fixes_since_start[ss] >= cfg.warmup_fixes) & (t[step] - cols.t_start[ss] >= cfg.warmup_s)
-            stepped = np.where(result.frozen | low_speed[step], 2, 1)
-            # the measured SOG, as the range was learned on: a hull used far outside its range can
-            # drive the filter's speed state anywhere (seen: 0.6 m/s in the state at 1.5 m/s SOG)
-            outside = _outside_hull(hull.u_min_mps[step], hull.u_max_mps[step], y[step, 2])
-            stepped = np.where(outside, 4, stepped)
-            status[step] = np.where(reset, 3, np.where(warm, stepped, 0))
-        theta, std, level = bank.theta[s], bank.theta_std(s), bank.excitation[s]
+        result = bank.step(s, y, u, dt, r_extra, restart=started)
+        np.add.at(cols.resets, s[result.reset], 1)
+        warm = np.empty(len(s), bool)
+        _warm_rows(
+            s, t, started, result.reset, cols.fixes_since_start, cols.t_start, cfg.warmup_fixes, cfg.warmup_s, warm
+        )
+        stepped = np.where(result.frozen | low_speed, 2, 1)
+        # the measured SOG, as the range was learned on: a hull used far outside its range can
+        # drive the filter's speed state anywhere (seen: 0.6 m/s in the state at 1.5 m/s SOG)
+        stepped = np.where(_outside_hull(hull.u_min_mps, hull.u_max_mps, y[:, 2]), 4, stepped)
+        # warming_up (0) also on a (re)start: nothing stepped
+        status = np.where(started, 0, np.where(result.reset, 3, np.where(warm, stepped, 0)))
+        theta, std, level = result.theta, result.theta_std, result.excitation
         if self.otter:
             loss, loss_std, seen = theta, std, np.ones(theta.shape, bool)
         else:
-            loss, loss_std, seen = self._kinematic_losses(theta, std, u, bank.x[s, 2], hull)
+            loss, loss_std, seen = self._kinematic_losses(theta, std, u, result.x[:, 2], hull)
         # judged once theta is pinned: the otter's theta is the propellers'; both sides of the
         # kinematic model rest on both of its directions (its loss_std, propagated through the
         # mapping, is small wherever the mapping ignores theta, which is no knowledge of it)
@@ -387,11 +382,11 @@ class TwinGroup:
             accepted=ok,
             t_s=t,
             status=status,
-            x=bank.x[s],
+            x=result.x,
             theta=theta,
             theta_std=std,
             excitation=level,
-            excited=excited,
+            excited=result.excited,
             u=u,
             low_speed=low_speed,
             loss=loss,
@@ -431,6 +426,19 @@ class TwinGroup:
 
 
 COMMAND_REASONS = ("bad_command", "command_out_of_range", "command_time_ahead")
+
+
+@numba.njit(cache=True)
+def _warm_rows(slots, t_s, started, reset, fixes_since_start, t_start, warmup_fixes, warmup_s, warm):
+    """Per fix in row order: its vessel's fixes and time since its history (re)started, and
+    whether both have reached the warm-up."""
+    for i in range(slots.shape[0]):
+        s = slots[i]
+        if started[i] or reset[i]:
+            fixes_since_start[s], t_start[s] = 1, t_s[i]
+        else:
+            fixes_since_start[s] += 1
+        warm[i] = fixes_since_start[s] >= warmup_fixes and t_s[i] - t_start[s] >= warmup_s
 
 
 def _outside_hull(u_min_mps, u_max_mps, speed_mps) -> np.ndarray:
