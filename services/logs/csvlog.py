@@ -44,8 +44,6 @@ UNPARSABLE_ROW = "unparsable_row"  # the csv module refused the line (a field ov
 
 # float() also takes "1_000", " 12 " and "infinity"; a log cell should be a plain decimal.
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
-# the cells a row is read from, all plain decimals (the usual row): one match a row, not one a cell
-_NUMBERS = re.compile(rf"\s*{_NUMBER.pattern}\s*(?:,\s*{_NUMBER.pattern}\s*)*")
 _NON_FINITE = {"nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity", "+infinity", "-infinity"}
 
 
@@ -57,13 +55,10 @@ class _BadRow(Exception):
 def _rows(text: str):
     """Each non-blank line's cells, or None for a line the csv module cannot split."""
     for line in io.StringIO(text, newline=None):  # splits at "\n", "\r\n" and "\r" only
-        if '"' not in line:  # nothing quoted: the csv module would split at the commas too
-            row = line.rstrip("\n").split(",") if line.strip() else []
-        else:
-            try:
-                row = next(csv.reader([line]), [])
-            except csv.Error:
-                row = None
+        try:
+            row = next(csv.reader([line]), [])
+        except csv.Error:
+            row = None
         if row is None or any(cell.strip() for cell in row):
             yield row
 
@@ -97,21 +92,9 @@ def _header_index(path: str, header: list[str]) -> dict[str, int]:
     return index
 
 
-def _values(row: list[str], col: dict[str, int]) -> list[float | None]:
-    """The row's REQUIRED then OPTIONAL values (None for an optional column the log lacks)."""
-    names = [name for name in REQUIRED + OPTIONAL if name in col]
-    cells = [row[col[name]] for name in names]
-    if _NUMBERS.fullmatch(",".join(cells)):
-        values = dict(zip(names, map(float, cells)))
-        if not all(map(math.isfinite, values.values())):  # e.g. 1e999
-            raise _BadRow(NON_FINITE)
-    else:
-        values = {name: _number(cell, name in REQUIRED) for name, cell in zip(names, cells)}
-    return [values.get(name) for name in REQUIRED + OPTIONAL]
-
-
 def _row_fix(row: list[str], col: dict[str, int]) -> LogFix:
-    t_s, lat, lon, sog, cog, port, stbd, heading = _values(row, col)
+    t_s, lat, lon, sog, cog = (_number(row[col[name]], True) for name in REQUIRED)
+    port, stbd, heading = (_number(row[col[name]], False) if name in col else None for name in OPTIONAL)
     for reason in (
         check_position(lat, lon),
         check_sog(sog),
