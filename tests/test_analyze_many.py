@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.alerting.quiet import quiet
 from services.alerting.rule import AlertTracker, default_rules, judge_estimate
 from services.analysis.batch import merged_calls
 from services.analysis.progress import Progress
@@ -210,8 +209,24 @@ def test_the_judging_shortcut_makes_the_alerts_the_rule_makes(logdir):
         assert expected == log.result.transitions
 
 
-def test_quiet_only_below_every_threshold_at_rest():
-    loss = np.array([[0.1, 0.1], [0.2, 0.0], [-0.5, 0.14], [np.nan, 0.0], [0.1, 0.1]])
-    rest = np.array([True, True, True, True, False])
-    assert quiet(rest, loss, 0.15).tolist() == [True, False, True, False, False]
-    assert not quiet(rest, loss, 0.0).any()
+def test_changes_is_exactly_where_update_changes_a_tracker():
+    """AlertTracker.changes, asked before each row, holds where update then changes the
+    tracker (its state or the start of its condition) and nowhere else: values around each
+    threshold and its hysteresis, NaN, excitation lost and back, times past for_s and clear_s."""
+    rng = np.random.default_rng(11)
+    for rule in default_rules():
+        tracker = AlertTracker(rule)
+        t = np.cumsum(rng.choice([0.2, 0.2, 1.0, 4.0], 3000))
+        levels = rule.threshold + np.array([-0.2, -0.06, -0.05, -0.04, 0.0, 0.01, 0.3])
+        value = rng.choice(levels, len(t))
+        value = np.where(rng.random(len(t)) < 0.02, np.nan, value)
+        value = np.where(rng.random(len(t)) < 0.5, np.repeat(value[::10], 10)[: len(t)], value)  # runs of a level
+        excited = rng.random(len(t)) < 0.9
+        seen = set()
+        for k in range(len(t)):
+            want = tracker.changes(t[k : k + 1], value[k : k + 1], excited[k : k + 1])[0]
+            before = (tracker.state, tracker._since)
+            tracker.update(t[k], value[k], excited[k])
+            assert bool(want) == ((tracker.state, tracker._since) != before), (rule, k, before)
+            seen.add((before[0], before[1] is None, bool(want)))
+        assert len(seen) >= 7, seen  # every state, changing and not

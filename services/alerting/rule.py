@@ -11,6 +11,8 @@ aggregator run the same rule.
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
+
 from schemas.messages import Alert, FaultEstimate
 
 State = Literal["ok", "pending", "firing", "resolved"]
@@ -52,12 +54,13 @@ def alert_id(vessel: str, kind: str, side: str | None, level: str) -> str:
 def rule_input(rule: AlertRule, estimate: FaultEstimate) -> tuple[float, bool]:
     """The (value, judged) a loss rule takes from an estimate: a side's one-sided loss, or the
     common loss, which needs both sides judged and the hull inside the speeds it was learned at
-    (beyond them a drag mismatch reads as a common loss)."""
+    (beyond them a drag mismatch reads as a common loss). On estimates as columns too (any
+    object with FaultEstimate's field names as numpy arrays): then both are arrays."""
     if rule.kind == "propeller_loss":
         if rule.side == "port":
             return estimate.port_one_sided, estimate.port_excited
         return estimate.stbd_one_sided, estimate.stbd_excited
-    judged = estimate.port_excited and estimate.stbd_excited and estimate.status != "hull_out_of_range"
+    judged = estimate.port_excited & estimate.stbd_excited & (estimate.status != "hull_out_of_range")
     return estimate.common_loss, judged
 
 
@@ -111,6 +114,27 @@ class AlertTracker:
         if t_s - self._since >= rule.clear_s:
             return self._go("resolved", t_s, value, since=self._since)
         return None
+
+    def changes(self, t_s: np.ndarray, value: np.ndarray, excited: np.ndarray) -> np.ndarray:
+        """Per row (estimates in time order, as arrays), whether ``update`` would change
+        anything there, a transition or the start or end of a condition, were the tracker in
+        the state it is in now. Written as ``update``'s conditions, NaN as it takes it (a NaN
+        value is never above a threshold)."""
+        rule, since = self.rule, self._since
+        if self.state in ("ok", "resolved"):
+            return excited & (value >= rule.threshold)
+        if self.state == "pending":
+            return ~excited | ~(value >= rule.threshold) | (t_s - since >= rule.for_s)
+        if since is None:  # firing, held
+            return excited & ~(value >= rule.threshold - rule.hysteresis)
+        # firing, clearing since ``since``: evidence broken, back above, or cleared
+        return ~excited | (value >= rule.threshold - rule.hysteresis) | (t_s - since >= rule.clear_s)
+
+    def first_change(self, t_s: np.ndarray, value: np.ndarray, excited: np.ndarray) -> int:
+        """The first row on which ``update`` would change anything (``changes``), len(t_s)
+        when none would: the rows before it can go unjudged."""
+        change = self.changes(t_s, value, excited)
+        return int(np.argmax(change)) if change.any() else len(change)
 
     def _go(self, state: State, t_s: float, value: float, since: float | None = None) -> Transition:
         self.state = state

@@ -138,14 +138,12 @@ def _state_names(model: str) -> tuple:
     return (*MODELS[model]().state_names, *CURRENT_NAMES)
 
 
-def has_commands(fixes) -> bool:
-    return bool(fixes) and all(f.port_rpm_cmd is not None and f.stbd_rpm_cmd is not None for f in fixes)
-
-
-def choose_model(fixes, model: str) -> str:
+def choose_model(cols: LogColumns, model: str) -> str:
+    """The model for a log's columns (read with their commands): the otter model needs one on every fix."""
+    commanded = len(cols) > 0 and bool(np.isfinite(cols.rpm).all())
     if model == "auto":
-        return "otter" if has_commands(fixes) else "kinematic"
-    if model == "otter" and not has_commands(fixes):
+        return "otter" if commanded else "kinematic"
+    if model == "otter" and not commanded:
         raise ValueError("the otter model needs port_rpm_cmd and stbd_rpm_cmd on every fix")
     return model
 
@@ -210,7 +208,10 @@ def _prepare(fixes, model: str, hull: OtterParams, learn_s: float):
     """(model, columns, hull, t0, calibration) of one log, or ValueError."""
     if not fixes:
         raise ValueError("no fixes to analyze")
-    model = choose_model(fixes, model)
+    cols = LogColumns.from_fixes(fixes, commands=True)
+    model = choose_model(cols, model)
+    if model != "otter":
+        cols.rpm = cols.rpm_meas = None
     t0 = fixes[0].t_s
     calibration = None
     if learn_s > 0.0:
@@ -222,7 +223,7 @@ def _prepare(fixes, model: str, hull: OtterParams, learn_s: float):
             hull,
         )
         hull = calibration.params
-    return model, LogColumns.from_fixes(fixes, commands=model == "otter"), hull, t0, calibration
+    return model, cols, hull, t0, calibration
 
 
 def _result(model: str, cols: LogColumns, t0: float, calibration, run: LogRun):

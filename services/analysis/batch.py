@@ -11,26 +11,26 @@ depend on the others in the batch.
 
 ``run_logs`` feeds the schedule and keeps, per log, the columns of every accepted fix and the
 alert transitions its estimates made (``fault_estimate`` then ``judge_estimate``, as the live
-aggregator judges; estimates that cannot move a tracker at rest are skipped, see
-``services.alerting.quiet``). Nothing here reads or writes files.
+aggregator judges; an estimate on which no tracker can change goes unjudged:
+``AlertTracker.first_change``). Nothing here reads or writes files.
 """
 
 import math
-import operator
 from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from schemas.messages import Alert
-from services.alerting.quiet import at_rest, lowest_threshold, quiet
-from services.alerting.rule import AlertTracker, default_rules, judge_estimate
-from services.twin.estimate_message import fault_estimate
+from services.alerting.quiet import at_rest
+from services.alerting.rule import AlertTracker, default_rules, judge_estimate, rule_input
+from services.twin.estimate_message import estimate_columns, fault_estimate
 from services.twin.otter_params import OtterParams
 from services.twin.thrust import SIDES
 from services.twin.twin import CURRENT_NAMES, STATUSES, TwinConfig, TwinGroup
 
 STEP_S = 0.2  # the merge step: the fastest receiver's period
+STATUS_NAMES = np.array(STATUSES)
 CHUNK_FIXES = 4096  # fixes a group call when logs go whole: the call's fixed cost is nothing beside them
 FIX_FIELDS = ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")
 
@@ -59,12 +59,11 @@ class LogColumns:
         fixes = list(fixes)
 
         def columns(*names) -> np.ndarray:  # (n, len(names)), None as NaN
-            get = operator.attrgetter(*names)
             try:
-                rows = [get(f) for f in fixes]
+                cols = [[getattr(f, name) for f in fixes] for name in names]
             except AttributeError:  # records without the optional fields
-                rows = [tuple(getattr(f, name, None) for name in names) for f in fixes]
-            return np.array(rows, dtype=float).reshape(len(fixes), len(names))
+                cols = [[getattr(f, name, None) for f in fixes] for name in names]
+            return np.array(cols, dtype=float).reshape(len(names), len(fixes)).T
 
         fix = columns("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")
         cols = {name: np.ascontiguousarray(fix[:, j]) for j, name in enumerate(FIX_FIELDS)}
@@ -181,8 +180,8 @@ def run_logs(
     rules = rules or default_rules()
     trackers = [[AlertTracker(rule) for rule in rules] for _ in logs]
     transitions: list[list[Alert]] = [[] for _ in logs]
-    rest = np.ones(n_logs, bool)
-    lowest = lowest_threshold(rules)
+    resting = [AlertTracker(rule) for rule in rules]  # never updated: a tracker at rest
+    rest = np.ones(n_logs, bool)  # each log's trackers all at rest (ok or resolved)
     name = model.name
     accepted, t_out, status, x, loss, loss_std, side_excited, side_excitation, judged_out = out.values()
     log_of = np.repeat(np.arange(n_logs), lengths)
@@ -229,23 +228,25 @@ def run_logs(
         side_excited[pos] = excited
         side_excitation[pos] = fed.side_excitation
         judged_out[pos] = judged
-        loud = ~quiet(np.ones(len(pos), bool), fed.loss, lowest)  # judged even at rest
-        if not loud.any() and rest[sel].all():
+        est = estimate_columns(fed.t_s, STATUS_NAMES[fed.status], fed.loss, excited, judged)
+        inputs = [rule_input(rule, est) for rule in rules]
+        # a log at rest stays so through rows that would not move a tracker at rest
+        wake = np.logical_or.reduce([tr.changes(fed.t_s, v, e) for tr, (v, e) in zip(resting, inputs)])
+        need = wake | ~rest[sel]
+        if not need.any():
             continue
         columns = (fed.t_s, fed.status, fed.loss, fed.loss_std, excited, fed.side_excitation, judged)
-        cuts = np.flatnonzero(np.diff(sel)) + 1  # sel is in log order: a run of rows a log
-        for a, b in zip([0, *cuts.tolist()], [*cuts.tolist(), len(sel)]):
+        starts_at = np.flatnonzero(np.diff(sel, prepend=-1))  # sel is in log order: a run of rows a log
+        ends_at = np.append(starts_at[1:], len(sel))
+        run_of = np.cumsum(np.diff(sel, prepend=-1) != 0) - 1
+        for run in np.unique(run_of[need]).tolist():
+            a, b = int(starts_at[run]), int(ends_at[run])
             i = int(sel[a])
-            rows = None
-            for j in _judged_rows(loud[a:b], rest, i):
-                if rows is None:  # as floats, for the run's rows from the first judged one
-                    rows, first = [c[a + j : b].tolist() for c in columns], j
-                t_s, code, *pairs, judged_j = (r[j - first] for r in rows)
+            for j in _changing_rows(trackers[i], fed.t_s[a:b], [(v[a:b], e[a:b]) for v, e in inputs]):
+                t_s, code, *pairs, judged_j = (c[a + j].tolist() for c in columns)
                 estimate = fault_estimate(vessels[i], t_s, name, STATUSES[code], *pairs, judged=judged_j)
-                alerts = judge_estimate(trackers[i], estimate)
-                if alerts:
-                    transitions[i] += alerts
-                rest[i] = at_rest(trackers[i])
+                transitions[i] += judge_estimate(trackers[i], estimate)
+            rest[i] = at_rest(trackers[i])
     level = group.side_excitation(group.bank.excitation[slots]) if n_logs else np.zeros((0, 2))
     runs = []
     for i, (start, n) in enumerate(zip(starts.tolist(), lengths.tolist())):
@@ -276,20 +277,21 @@ def _chunks(total: int, measured: np.ndarray | None, size: int = CHUNK_FIXES):
         yield np.arange(a, b)
 
 
-def _judged_rows(loud: np.ndarray, rest: np.ndarray, i: int):
-    """The rows of log i's run (in order) that its trackers must judge: every row while they
-    are not at rest (``rest[i]``, which judging a row updates), and the ``loud`` ones when
-    they are (a quiet row cannot move a tracker at rest: services.alerting.quiet)."""
-    loud_rows = np.flatnonzero(loud)
-    j, n = 0, len(loud)
+def _changing_rows(trackers, t_s: np.ndarray, inputs: list, window: int = 64):
+    """The rows of a log's run (in order) on which one of its trackers may change, each found
+    from the trackers' state after the caller has judged the one before
+    (``AlertTracker.first_change``; ``inputs``: per tracker its (value, excited) columns);
+    the others cannot move them and go unjudged. Searched in windows that grow while nothing
+    changes, so a run costs a few searches plus one a judged row."""
+    j, n, w = 0, len(t_s), window
     while j < n:
-        if rest[i]:
-            k = int(np.searchsorted(loud_rows, j))
-            if k == len(loud_rows):
-                return
-            j = int(loud_rows[k])
-        yield j
-        j += 1
+        end = min(n, j + w)
+        k = j + min(tr.first_change(t_s[j:end], v[j:end], e[j:end]) for tr, (v, e) in zip(trackers, inputs))
+        if k < end:
+            yield k
+            j, w = k + 1, window
+        else:
+            j, w = end, 4 * w
 
 
 def estimate_of(run: LogRun, j: int, model: str, **context):

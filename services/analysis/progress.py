@@ -1,5 +1,6 @@
-"""A progress bar for long offline runs: fixes done of the total and fixes per second, redrawn
-in place (carriage returns) at most a few times a second, on a terminal only."""
+"""A progress bar for long offline runs: fixes done of the total and fixes per second, drawn
+at the first step, then redrawn in place (carriage returns) at most a few times a second, on
+a terminal only."""
 
 import sys
 import time
@@ -23,7 +24,7 @@ class Progress:
         if not self.enabled:
             return
         now = time.monotonic()
-        if now - self._last >= self.interval_s:
+        if not self._drawn or now - self._last >= self.interval_s:
             self._last = now
             self._draw(now)
 

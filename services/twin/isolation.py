@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.twin.otter_params import OtterParams
+from services.twin.straightline import SCALAR
 from services.twin.thrust import allocate
 
 MIN_SIDE_THRUST_N = 5.0  # below this T_true, a ratio of thrusts is noise
@@ -44,14 +45,14 @@ def kinematic_side_losses(theta_a, theta_r, a, r, speed, hull: OtterParams = Ott
 
 @dataclass(frozen=True, slots=True)
 class LossSplit:
-    common: float  # propulsion_efficiency loss
+    common: float  # propulsion_efficiency loss (or a column of them)
     port: float  # propeller_loss, one-sided part
     stbd: float
 
 
-def split_losses(port_loss: float, stbd_loss: float) -> LossSplit:
+def split_losses(port_loss: float, stbd_loss: float, xp=SCALAR) -> LossSplit:
     """Port-only 0.3 -> common 0, port 0.3; both 0.2 -> common 0.2, one-sided 0 (losses clipped
-    to [0, 1] first: an estimate below 0 is noise, not extra thrust)."""
-    port, stbd = min(max(port_loss, 0.0), 1.0), min(max(stbd_loss, 0.0), 1.0)
-    common = min(port, stbd)
+    to [0, 1] first: an estimate below 0 is noise, not extra thrust). On arrays with ``VECTOR``."""
+    port, stbd = xp.clip(port_loss, 0.0, 1.0), xp.clip(stbd_loss, 0.0, 1.0)
+    common = xp.where(stbd < port, stbd, port)  # min(port, stbd), NaN as min takes it
     return LossSplit(common, port - common, stbd - common)
