@@ -1,6 +1,6 @@
 """`propwatch analyze` throughput: one 5 Hz log, and many logs batched as one fleet.
 
-    python tools/bench_analyze.py [--fixes 18000] [--logs 100] [--log-s 600] [--cache DIR]
+    python tools/bench_analyze.py [--fixes 18000] [--tile 1] [--logs 100] [--log-s 600] [--cache DIR]
 
 Both go through the CLI's own functions (``services.offline.read_logs`` and ``analyze_logs``,
 as ``run_analyze`` calls them), on CSV logs simulated once (``simulate_fleet``: otter, s-turn,
@@ -8,7 +8,10 @@ the typical receiver, a port fault on every other log) and cached in a temp dire
 one JSON object: per case the fixes, logs, wall and CPU seconds of the analysis (reading the
 CSVs apart, ``read_s``), fixes per wall and per CPU second, the share of the analysis spent
 inside the twin (``TwinGroup.feed`` and ``command``), the load average before and after, and
-the target (20 000 fixes/s for one log, 200 000 batched) with whether it was met; and apart
+the target (20 000 fixes/s for one log, 200 000 batched) with whether it was met (``--tile 24``:
+the single log is the simulated one 24 times end to end on one clock, so a 1 h log makes a
+24 h one, and ``with_read_s`` is how long it takes from its file; the vessel jumps back to
+its start at each seam, which the twin takes as it would a receiver's jump); and apart
 from the cases, the CPU of loading the compiled loops (``warm_up_cpu_s``, once a process).
 """
 
@@ -33,6 +36,27 @@ from services.twin.twin import TwinGroup
 
 RATE_HZ = 5.0
 TARGETS = {"single": 20_000, "batched": 200_000}  # fixes per second (the issue)
+
+
+def tiled_log(path: Path, times: int) -> Path:
+    """The log ``times`` times end to end, its clock running on across each seam."""
+    if times == 1:
+        return path
+    out = path.with_name(f"{path.stem}-x{times}.csv")
+    if out.exists():
+        return out
+    with open(path, newline="") as f:
+        header, *rows = list(csv.reader(f))
+    t = header.index("t_s")
+    span = float(rows[-1][t]) - float(rows[0][t]) + 1.0 / RATE_HZ
+    tmp = out.with_suffix(".tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        for k in range(times):
+            writer.writerows(row[:t] + [repr(float(row[t]) + k * span)] + row[t + 1 :] for row in rows)
+    tmp.rename(out)
+    return out
 
 
 def simulated_logs(cache: Path, n_logs: int, duration_s: float) -> list[Path]:
@@ -118,6 +142,7 @@ def run_case(case: str, paths: list[Path]) -> dict:
         "fixes_per_cpu_s": round(fixes / cpu_s),
         "cpu_us_per_fix": round(1e6 * cpu_s / fixes, 2),
         "fixes_per_s_with_read": round(fixes / (wall_s + read_s)),
+        "with_read_s": round(wall_s + read_s, 3),
         "twin_share": round(twin.seconds / wall_s, 3),
         "outside_twin_us_per_fix": round(1e6 * (wall_s - twin.seconds) / fixes, 2),
         "loadavg": [round(v, 2) for v in load_before],
@@ -133,6 +158,7 @@ def main() -> None:
     parser.add_argument("--logs", default="100", help="batched fleet sizes, comma-separated")
     parser.add_argument("--log-s", type=float, default=600.0, help="each batched log's duration, s")
     parser.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "propwatch-bench-analyze"))
+    parser.add_argument("--tile", type=int, default=1, help="the single log this many times end to end")
     parser.add_argument("--skip-single", action="store_true")
     args = parser.parse_args()
     cache = Path(args.cache)
@@ -141,7 +167,8 @@ def main() -> None:
     warm_up_cpu_s = time.process_time() - cpu0
     cases = []
     if not args.skip_single:
-        cases.append(run_case("single", simulated_logs(cache, 1, args.fixes / RATE_HZ)))
+        (one,) = simulated_logs(cache, 1, args.fixes / RATE_HZ)
+        cases.append(run_case("single", [tiled_log(one, args.tile)]))
     for n in (int(v) for v in args.logs.split(",") if v):
         cases.append(run_case("batched", simulated_logs(cache, n, args.log_s)))
     print(

@@ -179,7 +179,8 @@ def group_key(config: TwinConfig) -> TwinConfig:
 
 class TwinGroup:
     """The twins of vessels sharing a model and tuning (``group_key``), in the slots of one
-    ``AekfBank``; ``feed`` and ``command`` take a batch with each slot at most once."""
+    ``AekfBank``; ``feed`` and ``command`` take their rows in order, a slot as often as it has
+    fixes (one fix a slot a call with the water's current on)."""
 
     def __init__(self, config: TwinConfig, capacity: int = 64) -> None:
         self.config = group_key(config)
