@@ -261,6 +261,7 @@ BAD_ANY_CELL = [
     ("1_000", "not_a_number"),
     ("1.2.3", "not_a_number"),
     ("1e", "not_a_number"),
+    ("\uff11\uff12", "not_a_number"),  # fullwidth digits: float() takes them, a plain decimal has none
     ("\x00", "not_a_number"),
     ('5"5', "not_a_number"),
     ('"x', None),  # a stray quote: costs its own row (field_count, or not_a_number if last), not the rest of the file

@@ -9,7 +9,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import re
 from pathlib import Path
 
 from .records import (
@@ -42,8 +41,8 @@ MISSING_VALUE = "missing_value"
 NOT_A_NUMBER = "not_a_number"
 UNPARSABLE_ROW = "unparsable_row"  # the csv module refused the line (a field over its size limit)
 
-# float() also takes "1_000", " 12 " and "infinity"; a log cell should be a plain decimal.
-_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+# float() also takes "1_000" and "infinity"; a log cell should be a plain decimal, made of these.
+_PLAIN = "0123456789+-.eE"
 _NON_FINITE = {"nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity", "+infinity", "-infinity"}
 
 
@@ -54,11 +53,15 @@ class _BadRow(Exception):
 
 def _rows(text: str):
     """Each non-blank line's cells, or None for a line the csv module cannot split."""
+    limit = csv.field_size_limit()
     for line in io.StringIO(text, newline=None):  # splits at "\n", "\r\n" and "\r" only
-        try:
-            row = next(csv.reader([line]), [])
-        except csv.Error:
-            row = None
+        if '"' not in line and len(line) < limit:  # nothing quoted, no field over the limit:
+            row = line.rstrip("\n").split(",") if line != "\n" else []  # as the csv module splits it
+        else:
+            try:
+                row = next(csv.reader([line]), [])
+            except csv.Error:
+                row = None
         if row is None or any(cell.strip() for cell in row):
             yield row
 
@@ -69,11 +72,12 @@ def _number(cell: str, required: bool) -> float | None:
         if required:
             raise _BadRow(MISSING_VALUE)
         return None
-    if cell.lower() in _NON_FINITE:
-        raise _BadRow(NON_FINITE)
-    if not _NUMBER.fullmatch(cell):
-        raise _BadRow(NOT_A_NUMBER)
-    value = float(cell)
+    if cell.strip(_PLAIN):  # a character no plain decimal has
+        raise _BadRow(NON_FINITE if cell.lower() in _NON_FINITE else NOT_A_NUMBER)
+    try:  # of these characters, float() takes exactly the plain decimals (no "_", "inf", "nan")
+        value = float(cell)
+    except ValueError:
+        raise _BadRow(NOT_A_NUMBER) from None
     if not math.isfinite(value):  # e.g. 1e999
         raise _BadRow(NON_FINITE)
     return value
