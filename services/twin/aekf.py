@@ -41,6 +41,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 
 from services.twin import compiled
@@ -261,6 +262,17 @@ def _innovation(model: Model, y: list, predicted: list, xp) -> list:
     return [wrap_pi(a - b, xp) if angle else a - b for a, b, angle in zip(y, predicted, model.angle_states)]
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _theta_std(rows, j0, lam, std):
+    """Per row, theta's 1-sigma from J (columns j0.. of ``rows``: J00, J01, J10, J11): with
+    forgetting, Cov(theta) ~ S / (1 + lambda) at equilibrium, S = J^-1 (2 x 2: the guard's p)."""
+    for i in range(rows.shape[0]):
+        a, b, d = rows[i, j0], rows[i, j0 + 1], rows[i, j0 + 3]
+        det = a * d - b * b
+        std[i, 0] = np.sqrt(d / det / (1.0 + lam))
+        std[i, 1] = np.sqrt(a / det / (1.0 + lam))
+
+
 _FLIP_SIGNS = np.array([[1.0, -1.0], [-1.0, 1.0]])
 
 
@@ -321,8 +333,7 @@ class AekfBank:
         self._reset_rows = np.concatenate([r for name, r in rows.items() if name != "hull"])
         self._restart_rows = np.concatenate([rows["x"], rows["P"], rows["Ups"]])
         self._x_rows = rows["x"][:m]
-        self._report = {name: rows[name] for name in ("x", "theta", "J", "excitation")}
-        self._report_rows = np.concatenate(list(self._report.values()))
+        self._report_rows = np.concatenate([rows[name] for name in ("x", "theta", "J", "excitation")])
         self._blank = np.array([np.nan] * m + [0.0] * p + [1.0, 1.0])  # no innovation, frozen, finite
 
     def _bind(self) -> None:
@@ -435,10 +446,10 @@ class AekfBank:
 
     def theta_std(self, slots) -> np.ndarray:
         """1-sigma of theta: with forgetting, Cov(theta) ~ S / (1 + lambda) at equilibrium."""
-        return self._std_of(self.J[np.atleast_1d(slots)])
-
-    def _std_of(self, J: np.ndarray) -> np.ndarray:
-        return np.sqrt(np.diagonal(_inv_sym(J), axis1=1, axis2=2) / (1.0 + self.config.lam))
+        J = compiled.contiguous(self.J[np.atleast_1d(slots)].reshape(-1, self.p * self.p))
+        std = np.empty((len(J), self.p))
+        _theta_std(J, 0, self.config.lam, std)
+        return std
 
     # --- the recursion ------------------------------------------------------------------
     def step(self, slots, y: np.ndarray, u: np.ndarray, dt_s: np.ndarray, r_extra=None, restart=None) -> StepResult:
@@ -457,19 +468,21 @@ class AekfBank:
         extra = np.zeros((k, m)) if r_extra is None else compiled.contiguous(np.reshape(r_extra, (k, m)))
         restart = np.zeros(k, bool) if restart is None else compiled.contiguous(restart, bool)
         out = np.empty((k, m + p + 2))  # innovation, excited, frozen, finite (_RESULTS)
-        report = np.empty((k, len(self._report_rows)))
+        report = np.empty((k, len(self._report_rows)))  # x, theta, J, excitation
         rows = (self._restart_rows, self._reset_rows, self._x_rows, self._blank, self._report_rows)
         self._kernel(self._buf, slots, y, extra, u, dt, restart, self._fresh, *rows, out, report)
-        x, theta, J, excitation = np.split(report, np.cumsum([len(r) for r in self._report.values()])[:-1], axis=1)
+        std = np.empty((k, p))
+        n = self.n
+        _theta_std(report, n + p, self.config.lam, std)
         return StepResult(
             excited=out[:, m : m + p] != 0.0,
             frozen=out[:, m + p] != 0.0,
             reset=out[:, m + p + 1] == 0.0,
             innovation=out[:, :m],
-            x=x,
-            theta=theta,
-            theta_std=self._std_of(J.reshape(k, p, p)),
-            excitation=excitation,
+            x=report[:, :n],
+            theta=report[:, n : n + p],
+            theta_std=std,
+            excitation=report[:, n + p + p * p :],
         )
 
 
