@@ -12,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 
+import msgspec
 import pytest
 
 from schemas.messages import GnssFix
@@ -155,7 +156,7 @@ def test_stream_without_a_date_goes_relative_and_stays_so():
     noon = 1718452800.0
     whole = read_nmea_bytes(data)
     assert [f.t_s for f in whole] == [noon + s for s in range(15)]
-    assert [dataclasses.replace(f, t_s=0.0) for f in whole] == [dataclasses.replace(f, t_s=0.0) for f in fixes]
+    assert [msgspec.structs.replace(f, t_s=0.0) for f in whole] == [msgspec.structs.replace(f, t_s=0.0) for f in fixes]
 
 
 def read_nmea_bytes(data: bytes):

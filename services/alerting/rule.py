@@ -11,8 +11,6 @@ aggregator run the same rule.
 from dataclasses import dataclass
 from typing import Literal
 
-import numpy as np
-
 from schemas.messages import Alert, FaultEstimate
 
 State = Literal["ok", "pending", "firing", "resolved"]
@@ -115,7 +113,7 @@ class AlertTracker:
             return self._go("resolved", t_s, value, since=self._since)
         return None
 
-    def changes(self, t_s: np.ndarray, value: np.ndarray, excited: np.ndarray) -> np.ndarray:
+    def changes(self, t_s, value, excited):
         """Per row (estimates in time order, as arrays), whether ``update`` would change
         anything there, a transition or the start or end of a condition, were the tracker in
         the state it is in now. Written as ``update``'s conditions, NaN as it takes it (a NaN
@@ -130,11 +128,12 @@ class AlertTracker:
         # firing, clearing since ``since``: evidence broken, back above, or cleared
         return ~excited | (value >= rule.threshold - rule.hysteresis) | (t_s - since >= rule.clear_s)
 
-    def first_change(self, t_s: np.ndarray, value: np.ndarray, excited: np.ndarray) -> int:
+    def first_change(self, t_s, value, excited) -> int:
         """The first row on which ``update`` would change anything (``changes``), len(t_s)
-        when none would: the rows before it can go unjudged."""
+        when none would: the rows before it can go unjudged. (Arrays in, numpy's own methods:
+        this module is imported by commands that must not load numpy.)"""
         change = self.changes(t_s, value, excited)
-        return int(np.argmax(change)) if change.any() else len(change)
+        return int(change.argmax()) if change.any() else len(change)
 
     def _go(self, state: State, t_s: float, value: float, since: float | None = None) -> Transition:
         self.state = state
