@@ -200,3 +200,39 @@ def test_a_log_fed_in_one_call_or_in_chunks_equals_one_fix_a_call(model):
                     np.testing.assert_array_equal(got[name], value, err_msg=f"{case}: {name}")
             assert group.rejections[vessel] == alone_group.rejections[0], case
             assert group.cols.clock_restarts[vessel] == 1, case
+
+
+def test_measured_shaft_speeds_with_the_fixes_command_equal_a_command_before_the_fix():
+    """A fix's command carrying measured shaft speeds (an NMEA RPM, ESC telemetry) in feed's own
+    commands, a whole log in one call, gives what TwinGroup.command with them and then the fix
+    gives, one fix a call: the measurement replaces the lag model's speed at the fix's time."""
+    from services.twin.twin import TwinConfig, TwinGroup
+
+    cols, rpm = awkward_voyage()
+    n = len(cols)
+    meas = np.full((n, 2), np.nan)
+    rows = np.arange(100, 700, 3)  # accepted fixes, before the clock steps back
+    meas[rows, 0] = 0.8 * rpm[rows, 0]  # a fouled port shaft that cannot reach its command
+    meas[rows[::2], 1] = rpm[rows[::2], 1]
+    given = np.ones(n, bool)
+
+    one_call = TwinGroup(TwinConfig(model="otter"))
+    s = one_call.add(OtterParams())
+    whole = one_call.feed(np.full(n, s), *cols.T, commands=(rpm, given, meas))
+
+    alone = TwinGroup(TwinConfig(model="otter"))
+    a = alone.add(OtterParams())
+    theta, u = [], []
+    for k in range(n):
+        slot = np.array([a])
+        if np.isfinite(meas[k]).any():
+            assert alone.command(slot, cols[k : k + 1, 0], rpm[k : k + 1], meas[k : k + 1]) == [None]
+        fed = alone.feed(slot, *cols[k : k + 1].T, commands=(rpm[k : k + 1], given[:1]))
+        theta += list(fed.theta)
+        u += list(fed.u)
+    np.testing.assert_array_equal(whole.theta, np.array(theta))
+    np.testing.assert_array_equal(whole.u, np.array(u))
+    unmeasured = TwinGroup(TwinConfig(model="otter"))
+    b = unmeasured.add(OtterParams())
+    plain = unmeasured.feed(np.full(n, b), *cols.T, commands=(rpm, given))
+    assert np.abs(plain.u - whole.u).max() > 1.0  # the measurements moved the thrust

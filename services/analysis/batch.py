@@ -39,7 +39,7 @@ FIX_FIELDS = ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")
 class LogColumns:
     """One log as columns: the fixes, and for the otter model the command in force from each
     fix on (``rpm``, (n, 2)) and the measured shaft speeds where the log has them
-    (``rpm_meas``, (n, 2), NaN where not; a row with one goes to ``TwinGroup.command`` first)."""
+    (``rpm_meas``, (n, 2), NaN where not), which go with the fix's command."""
 
     t_s: np.ndarray
     lat_deg: np.ndarray
@@ -158,8 +158,8 @@ def run_logs(
 
     t_all, lat, lon, sog, cog = (flat(n) for n in ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg"))
     rpm = np.concatenate([log.rpm for log in logs]) if otter and total else None
-    has_meas = otter and any(log.rpm_meas is not None for log in logs)
-    if has_meas:
+    meas = None
+    if otter and any(log.rpm_meas is not None for log in logs):
         meas = np.concatenate(
             [log.rpm_meas if log.rpm_meas is not None else np.full((len(log), 2), np.nan) for log in logs]
         )
@@ -185,22 +185,11 @@ def run_logs(
     name = model.name
     accepted, t_out, status, x, loss, loss_std, side_excited, side_excitation, judged_out = out.values()
     log_of = np.repeat(np.arange(n_logs), lengths)
-    measured = np.isfinite(meas).any(axis=1) if has_meas else None
     if config.current.enabled:  # one fix a vessel a call (TwinGroup.feed)
         calls = ((sel, starts[sel] + k) for sel, k in merged_calls([log.t_s for log in logs], step_s))
     else:
-        calls = ((log_of[pos], pos) for pos in _chunks(total, measured))
+        calls = ((log_of[pos], pos) for pos in _chunks(total))
     for sel, pos in calls:
-        if has_meas and measured[pos].any():  # first the commands with measured shaft speeds
-            at = np.flatnonzero(measured[pos])  # (a whole log's call has one, its first row)
-            reasons = group.command(slots[sel[at]], t_all[pos[at]], rpm[pos[at]], meas[pos[at]])
-            refused = at[[r is not None for r in reasons]]
-            if len(refused):  # a refused command: its fix does not go in (counted by the group)
-                keep = np.ones(len(sel), bool)
-                keep[refused] = False
-                if not keep.any():
-                    continue
-                sel, pos = sel[keep], pos[keep]
         fed = group.feed(
             slots[sel],
             t_all[pos],
@@ -208,7 +197,7 @@ def run_logs(
             lon[pos],
             sog[pos],
             cog[pos],
-            commands=(rpm[pos], np.ones(len(pos), bool)) if otter else None,
+            commands=(rpm[pos], np.ones(len(pos), bool), None if meas is None else meas[pos]) if otter else None,
         )
         if progress is not None:
             progress(len(pos))
@@ -267,14 +256,10 @@ def run_logs(
     return runs
 
 
-def _chunks(total: int, measured: np.ndarray | None, size: int = CHUNK_FIXES):
-    """The flat positions of each group call when logs go whole: CHUNK_FIXES rows at a time,
-    a call starting at each fix with measured shaft speeds (its command goes first)."""
-    starts = np.arange(0, total, size)
-    if measured is not None:
-        starts = np.union1d(starts, np.flatnonzero(measured))
-    for a, b in zip(starts.tolist(), [*starts[1:].tolist(), total]):
-        yield np.arange(a, b)
+def _chunks(total: int, size: int = CHUNK_FIXES):
+    """The flat positions of each group call when logs go whole: CHUNK_FIXES rows at a time."""
+    for a in range(0, total, size):
+        yield np.arange(a, min(a + size, total))
 
 
 def _changing_rows(trackers, t_s: np.ndarray, inputs: list, window: int = 64):

@@ -34,10 +34,24 @@ MIN_FIX_GAP_S = 1e-6
 
 @numba.njit(cache=True)
 def fix_codes(
-    slots, fix, inputs_given, inputs, command_given, rpm, needs_command, commanded, t_last, behind, codes, restart, dt
+    slots,
+    fix,
+    inputs_given,
+    inputs,
+    command_given,
+    rpm,
+    rpm_meas,
+    needs_command,
+    commanded,
+    t_last,
+    behind,
+    codes,
+    restart,
+    dt,
 ):
     """Per row i in order (vessel ``slots[i]``, which may have several; ``fix[i]`` = t_s, lat,
-    lon, sog, cog): ``codes[i]``, ``restart[i]`` where this fix restarts its vessel's clock, and
+    lon, sog, cog; ``rpm_meas[i]`` its command's measured shaft speeds, NaN where not): ``codes[i]``,
+    ``restart[i]`` where this fix restarts its vessel's clock, and
     for an accepted fix ``dt[i]``, the time since its vessel's last (NaN after none or a
     restart), the fix then being its vessel's last (``t_last``). Counts each vessel's fixes
     older than its last in a row (``behind``); ``needs_command``: a fix without a command in
@@ -78,7 +92,9 @@ def fix_codes(
             port, stbd = (rpm[i, 0], rpm[i, 1]) if command_given[i] else (0.0, 0.0)
             if not (math.isfinite(port) and math.isfinite(stbd)):
                 code = 9
-            elif max(abs(port), abs(stbd)) > MAX_RPM:
+            elif max(abs(port), abs(stbd)) > MAX_RPM or (
+                command_given[i] and (abs(rpm_meas[i, 0]) > MAX_RPM or abs(rpm_meas[i, 1]) > MAX_RPM)
+            ):
                 code = 10
             elif needs_command and not command_given[i] and not commanded[s]:
                 code = 11

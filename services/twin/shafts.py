@@ -105,6 +105,7 @@ def _fix_rows(
     take,
     given,
     rpm,
+    rpm_meas,
     k_fwd,
     k_rev,
     n_max,
@@ -112,8 +113,7 @@ def _fix_rows(
     u,
 ):
     """Per fix, in row order: a clock restart, the mean thrust (``take``) and the fix's own
-    command (``given``)."""
-    no_meas = np.full(2, np.nan)
+    command (``given``, with its measured shaft speeds, NaN where not)."""
     for i in range(rows.shape[0]):
         state = (n_cmd, commanded, speed, t, thrust_mean, thrust_time)
         row = rows[i]
@@ -122,7 +122,7 @@ def _fix_rows(
         if take:
             _take_row(*state, row, t_s[i], k_fwd[i], k_rev[i], tau_s[i], u[i])
         if given[i]:
-            _set_row(*state, row, t_s[i], rpm[i], no_meas, k_fwd[i], k_rev[i], n_max[i], tau_s[i])
+            _set_row(*state, row, t_s[i], rpm[i], rpm_meas[i], k_fwd[i], k_rev[i], n_max[i], tau_s[i])
 
 
 def _state(cols: Columns) -> tuple:
@@ -149,14 +149,27 @@ def fix_shafts(cols: Columns, rows, t_s, hull, take: bool = True, restart=None, 
     at t_s, the integral empty; with ``take``, u for the step that ends at the fix, the mean
     thrust (port, stbd) since the vessel's last fix (the thrust now when no time has passed on
     the shafts' clock), the integral then starting over; ``commands`` = (rpm (k, 2), given
-    (k,)): the fix's own command, where given, in force from t_s on."""
+    (k,), measured (k, 2) or None): the fix's own command, where given, in force from t_s on,
+    with the shaft speeds the vessel measured then (NaN where not), which replace the lag
+    model's at that instant."""
     k = len(rows)
     u = np.empty((k, 2))
-    rpm, given = (np.zeros((k, 2)), np.zeros(k, bool)) if commands is None else commands
+    rpm, given, meas = (np.zeros((k, 2)), np.zeros(k, bool), None) if commands is None else commands
+    meas = np.full((k, 2), np.nan) if meas is None else contiguous(meas)
     restart = np.zeros(k, bool) if restart is None else restart
     k_fwd, k_rev, n_max, tau = (contiguous(v) for v in (hull.k_fwd, hull.k_rev, hull.n_max_radps, hull.shaft_tau_s))
     flags = contiguous(restart, bool), take, contiguous(given, bool)
     _fix_rows(
-        *_state(cols), contiguous(rows, np.intp), contiguous(t_s), *flags, contiguous(rpm), k_fwd, k_rev, n_max, tau, u
+        *_state(cols),
+        contiguous(rows, np.intp),
+        contiguous(t_s),
+        *flags,
+        contiguous(rpm),
+        meas,
+        k_fwd,
+        k_rev,
+        n_max,
+        tau,
+        u,
     )
     return u

@@ -276,7 +276,8 @@ class TwinGroup:
         call), except with the water's current on, whose fit takes the losses the vessel's last
         step left (one fix a vessel a call then). ``inputs`` = (values (k, 2), given (k,))
         overrides the kinematic model's GNSS-derived (a, r); ``commands`` = (rpm (k, 2), given
-        (k,)) is the propulsion command in force from a fix on."""
+        (k,)[, measured (k, 2)]) is the propulsion command in force from a fix on, with the
+        shaft speeds the vessel measured then (NaN where not)."""
         code, restart, dt = self._validate(slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands)
         reasons, details = self._refuse(
             slots,
@@ -291,7 +292,7 @@ class TwinGroup:
         lat, lon = lat_deg[ok], lon_deg[ok]
         self._set_origins(s, lat, lon)
         north, east = geodetic_to_ne_m(lat, lon, cols.lat0[s], cols.lon0[s], cols.h0[s], cfg.flat_earth)
-        own = None if commands is None else (commands[0][ok], commands[1][ok])
+        own = None if commands is None else tuple(None if c is None else c[ok] for c in _commands(commands))
         thrust = fix_shafts(self.shafts, s, t, hull, self.otter, restart, own)
         if cfg.current.enabled and len(np.unique(s)) < len(s):
             raise ValueError("with the water's current on, a vessel takes one fix a call")
@@ -330,11 +331,12 @@ class TwinGroup:
         fix = np.stack([t_s, lat_deg, lon_deg, sog_mps, cog_deg], axis=1)
         codes, restart, dt = np.empty(k, np.int64), np.empty(k, bool), np.full(k, np.nan)
         given_inputs, values = (no, fix[:, :2]) if inputs is None else (inputs[1], np.asarray(inputs[0], dtype=float))
-        given, rpm = (no, fix[:, :2]) if commands is None else (commands[1], np.asarray(commands[0], dtype=float))
+        rpm, given, meas = (fix[:, :2], no, None) if commands is None else _commands(commands)
+        meas = np.full((k, 2), np.nan) if meas is None else meas
         cols = self.cols
         fix_codes(
             *(contiguous(slots, np.intp), fix, contiguous(given_inputs, bool), contiguous(values)),
-            *(contiguous(given, bool), contiguous(rpm), self.otter),
+            *(contiguous(given, bool), contiguous(rpm), contiguous(meas), self.otter),
             *(self.shafts.commanded.copy(), cols.t_last, cols.behind, codes, restart, dt),
         )
         return codes, restart, dt
@@ -445,6 +447,13 @@ def _warm_rows(slots, t_s, started, reset, fixes_since_start, t_start, warmup_fi
 def _outside_hull(u_min_mps, u_max_mps, speed_mps) -> np.ndarray:
     """Whether each vessel runs beyond the speeds its hull was learned at."""
     return (speed_mps < u_min_mps - HULL_SPEED_MARGIN_MPS) | (speed_mps > u_max_mps + HULL_SPEED_MARGIN_MPS)
+
+
+def _commands(commands) -> tuple:
+    """(rpm, given, measured or None) from ``feed``'s commands, with or without the measured speeds."""
+    rpm, given, *meas = commands
+    measured = meas[0] if meas else None
+    return np.asarray(rpm, dtype=float), given, (None if measured is None else np.asarray(measured, dtype=float))
 
 
 def _first_failing(*failed: np.ndarray) -> np.ndarray:
