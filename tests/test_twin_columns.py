@@ -1,5 +1,6 @@
 """Per-vessel state as columns: rows stay apart, and many rows in one call equal each alone."""
 
+import functools
 import math
 
 import numpy as np
@@ -117,6 +118,13 @@ def test_a_measured_shaft_speed_replaces_the_lag_models_at_its_time():
 
 
 def awkward_voyage():
+    """``_awkward_voyage``, simulated once a session; copies, for a test may change them."""
+    cols, rpm = _awkward_voyage()
+    return cols.copy(), rpm.copy()
+
+
+@functools.cache
+def _awkward_voyage():
     """A simulated otter voyage (S-turns in a moderate sea, a port loss at 100 s) with what a
     vessel also sends: refused fixes (non-finite, repeated time, out of range, a bad command),
     a gap past the inputs' max_gap_s, and a receiver clock that steps back an hour for good."""
