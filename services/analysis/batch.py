@@ -1,13 +1,15 @@
-"""Many logs through one ``TwinGroup``, merged by time, each accepted fix judged by the alert
-rule: the fleet feeding that ``propwatch analyze`` (one log or many) and the evaluation
-campaign (``services/evaluation/runner.py``) share.
+"""Many logs through one ``TwinGroup``, each accepted fix judged by the alert rule: the fleet
+feeding that ``propwatch analyze`` (one log or many) and the evaluation campaign
+(``services/evaluation/runner.py``) share.
 
-Each log is a slot of the group with its own hull. ``merged_calls`` is the schedule: in steps
-of ``STEP_S`` of time *relative to each log's own start* (logs whose clocks differ by hours or
-days still batch; each twin only ever sees its own times), every log whose next fix falls in
-the step goes in one group call; a log with two fixes in a step goes again in a second call.
-A log's fixes always go in its own order, one a call, so what each twin computes does not
-depend on the others in the batch.
+Each log is a slot of the group with its own hull. The logs go whole, one after the other,
+``CHUNK_FIXES`` fixes a group call (``TwinGroup.feed`` takes a vessel's fixes in row order).
+With the water's current on a vessel takes one fix a call, and ``merged_calls`` is the
+schedule: in steps of ``STEP_S`` of time *relative to each log's own start* (logs whose clocks
+differ by hours or days still batch), every log whose next fix falls in the step goes in one
+group call; a log with two fixes in a step goes again in a second call. Either way each twin
+sees only its own fixes, in order, so what it computes does not depend on the others in the
+batch.
 
 ``run_logs`` feeds the schedule and keeps, per log, the columns of every accepted fix and the
 alert transitions its estimates made (``fault_estimate`` then ``judge_estimate``, as the live
@@ -140,8 +142,8 @@ def run_logs(
     step_s: float = STEP_S,
     progress=None,
 ) -> list[LogRun]:
-    """All logs through one TwinGroup of ``config``'s model and tuning, merged by time
-    (``merged_calls``), each log with its hull; an estimate before its log's
+    """All logs through one TwinGroup of ``config``'s model and tuning, whole (or merged by time,
+    ``merged_calls``, with the current on), each log with its hull; an estimate before its log's
     ``judged_from_s`` (absolute time; None: all judged) is warming up and excites nothing.
     ``progress(n)`` is told the fixes of each group call."""
     n_logs = len(logs)
@@ -225,9 +227,10 @@ def run_logs(
         if not need.any():
             continue
         columns = (fed.t_s, fed.status, fed.loss, fed.loss_std, excited, fed.side_excitation, judged)
-        starts_at = np.flatnonzero(np.diff(sel, prepend=-1))  # sel is in log order: a run of rows a log
+        new_run = np.diff(sel, prepend=-1) != 0  # sel is in log order: a run of rows a log
+        starts_at = np.flatnonzero(new_run)
         ends_at = np.append(starts_at[1:], len(sel))
-        run_of = np.cumsum(np.diff(sel, prepend=-1) != 0) - 1
+        run_of = np.cumsum(new_run) - 1
         for run in np.unique(run_of[need]).tolist():
             a, b = int(starts_at[run]), int(ends_at[run])
             i = int(sel[a])

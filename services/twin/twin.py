@@ -278,6 +278,7 @@ class TwinGroup:
         overrides the kinematic model's GNSS-derived (a, r); ``commands`` = (rpm (k, 2), given
         (k,)[, measured (k, 2)]) is the propulsion command in force from a fix on, with the
         shaft speeds the vessel measured then (NaN where not)."""
+        commands = _commands(commands, len(slots))
         code, restart, dt = self._validate(slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands)
         reasons, details = self._refuse(
             slots,
@@ -288,12 +289,12 @@ class TwinGroup:
         ok = np.flatnonzero(code == 0)
         s, t, restart, dt = slots[ok], t_s[ok], restart[ok], dt[ok]
         cols, cfg, hull = self.cols, self.config, self._hull(s)
-        np.add.at(cols.clock_restarts, s[restart], 1)  # an event, not a refusal: the fix is taken
+        if restart.any():
+            np.add.at(cols.clock_restarts, s[restart], 1)  # an event, not a refusal: the fix is taken
         lat, lon = lat_deg[ok], lon_deg[ok]
         self._set_origins(s, lat, lon)
         north, east = geodetic_to_ne_m(lat, lon, cols.lat0[s], cols.lon0[s], cols.h0[s], cfg.flat_earth)
-        own = None if commands is None else tuple(None if c is None else c[ok] for c in _commands(commands))
-        thrust = fix_shafts(self.shafts, s, t, hull, self.otter, restart, own)
+        thrust = fix_shafts(self.shafts, s, t, hull, self.otter, restart, tuple(c[ok] for c in commands))
         if cfg.current.enabled and len(np.unique(s)) < len(s):
             raise ValueError("with the water's current on, a vessel takes one fix a call")
         # judged in the water's frame: speed and course through the water, positions less the drift
@@ -323,7 +324,8 @@ class TwinGroup:
 
     def _validate(self, slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs, commands):
         """Code into FIX_REASONS per row (0: accepted; services.twin.checks), whether the fix
-        restarts its vessel's clock, and the time since its vessel's last fix. A fix that
+        restarts its vessel's clock, and the time since its vessel's last fix (``commands`` as
+        ``_commands`` gives them). A fix that
         restarts its vessel's clock restarts its inputs and shafts too; the filter restarts
         its state on it, and what it learned of the faults stays."""
         k = len(slots)
@@ -331,8 +333,7 @@ class TwinGroup:
         fix = np.stack([t_s, lat_deg, lon_deg, sog_mps, cog_deg], axis=1)
         codes, restart, dt = np.empty(k, np.int64), np.empty(k, bool), np.full(k, np.nan)
         given_inputs, values = (no, fix[:, :2]) if inputs is None else (inputs[1], np.asarray(inputs[0], dtype=float))
-        rpm, given, meas = (fix[:, :2], no, None) if commands is None else _commands(commands)
-        meas = np.full((k, 2), np.nan) if meas is None else meas
+        rpm, given, meas = commands
         cols = self.cols
         fix_codes(
             *(contiguous(slots, np.intp), fix, contiguous(given_inputs, bool), contiguous(values)),
@@ -356,7 +357,8 @@ class TwinGroup:
         accepted fix's estimate."""
         bank, cols, cfg = self.bank, self.cols, self.config
         result = bank.step(s, y, u, dt, r_extra, restart=started)
-        np.add.at(cols.resets, s[result.reset], 1)
+        if result.reset.any():
+            np.add.at(cols.resets, s[result.reset], 1)
         warm = np.empty(len(s), bool)
         _warm_rows(
             s, t, started, result.reset, cols.fixes_since_start, cols.t_start, cfg.warmup_fixes, cfg.warmup_s, warm
@@ -449,11 +451,14 @@ def _outside_hull(u_min_mps, u_max_mps, speed_mps) -> np.ndarray:
     return (speed_mps < u_min_mps - HULL_SPEED_MARGIN_MPS) | (speed_mps > u_max_mps + HULL_SPEED_MARGIN_MPS)
 
 
-def _commands(commands) -> tuple:
-    """(rpm, given, measured or None) from ``feed``'s commands, with or without the measured speeds."""
+def _commands(commands, k: int) -> tuple:
+    """``feed``'s commands for k fixes as (rpm (k, 2), given (k,), measured (k, 2)): none given
+    when None, NaN where no shaft speed was measured."""
+    if commands is None:
+        return np.zeros((k, 2)), np.zeros(k, bool), np.full((k, 2), np.nan)
     rpm, given, *meas = commands
-    measured = meas[0] if meas else None
-    return np.asarray(rpm, dtype=float), given, (None if measured is None else np.asarray(measured, dtype=float))
+    measured = meas[0] if meas and meas[0] is not None else np.full((k, 2), np.nan)
+    return np.asarray(rpm, dtype=float), np.asarray(given, dtype=bool), np.asarray(measured, dtype=float)
 
 
 def _first_failing(*failed: np.ndarray) -> np.ndarray:
