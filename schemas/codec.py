@@ -72,16 +72,11 @@ def finite_fields(message: msgspec.Struct) -> bool:
     return all(not isinstance(v, float) or math.isfinite(v) for v in msgspec.structs.astuple(message))
 
 
-def decode_finite(payload: bytes, encoding: str, kind: type, refuse):
-    """The message, or None once ``refuse(reason, detail)`` has been told why: it did not
-    decode, or a field is NaN or inf. Only MessagePack can carry those (JSON has no NaN and
-    msgspec refuses numbers beyond float range), and the check costs as much as the decoding."""
-    try:
-        message = decode(payload, encoding, kind)
-    except DecodeError as error:
-        refuse(error.reason, f"{kind.__name__}: {error}")
-        return None
+def decode_finite(payload: bytes, encoding: str, kind: type):
+    """The message, or DecodeError with the counted reason: it did not decode, or a field is NaN
+    or inf (``non_finite``). Only MessagePack can carry those (JSON has no NaN and msgspec
+    refuses numbers beyond float range), and the check costs as much as the decoding."""
+    message = decode(payload, encoding, kind)
     if not encoding.startswith(JSON) and not finite_fields(message):
-        refuse("non_finite", f"{kind.__name__} with NaN or inf")
-        return None
+        raise DecodeError("non_finite", "a field is NaN or inf")
     return message

@@ -25,7 +25,7 @@ class BurstLog:
 
 class Refusals:
     """Every refusal counted by reason, each reason logged once per burst: call it with
-    (reason, detail), as schemas.codec.decode_finite does."""
+    (reason, detail), e.g. a schemas.codec.DecodeError's."""
 
     def __init__(self, logger: logging.Logger, what: str = "refused") -> None:
         self.counts: collections.Counter[str] = collections.Counter()

@@ -4,7 +4,7 @@ every step, and what a cache gives back after a cut passes whole."""
 
 from schemas.codec import JSON, VESSEL_MESSAGE_MAX_BYTES, encode
 from schemas.messages import FaultEstimate, GnssFix
-from services.estimator.budget import admit, full_budget
+from services.estimator.budget import admit, capacity, full_budget
 from services.estimator.core import EstimatorCore, VesselLimits
 from services.twin.checks import CLOCK_RESTART_AFTER
 
@@ -81,7 +81,7 @@ def test_an_oversized_fix_is_refused_unread():
 
 
 def test_the_budget_counts_vessel_time_and_follows_a_clock_restart():
-    budget, rate, burst = full_budget(5.0, 2.0), 5.0, 2.0
+    budget, rate, burst = full_budget(5.0, 2.0), 5.0, capacity(5.0, 2.0)
     assert [admit(budget, 100.0, rate, burst) for _ in range(11)] == [True] * 10 + [False]  # a burst of 2 s
     assert admit(budget, 100.2, rate, burst) and not admit(budget, 100.2, rate, burst)  # 0.2 s buys one
     # a clock that moved back: older messages refill nothing, until as many in a row as

@@ -7,6 +7,7 @@ from services.twin.geodesy import (
     WGS84_A_M,
     WGS84_E2,
     NedOrigin,
+    geodetic_to_ne_m,
     meridian_radius_m,
     prime_vertical_radius_m,
 )
@@ -119,6 +120,19 @@ def test_exact_to_ne_matches_pymap3d_geodetic2ned_at_origin_height(origin, h0_m)
 
     north, east = frame.to_ne(lat, lon)
     ref_n, ref_e, _ = pymap3d.geodetic2ned(lat, lon, h0_m, origin[0], origin[1], h0_m)
+
+    np.testing.assert_allclose(north, ref_n, rtol=0.0, atol=1e-9)
+    np.testing.assert_allclose(east, ref_e, rtol=0.0, atol=1e-9)
+
+
+def test_exact_fleet_columns_one_origin_a_point_match_pymap3d():
+    """The twin's call: a fleet's fixes, each at its own vessel's origin and height."""
+    rng = np.random.default_rng(7)
+    lat0, lon0, h0 = rng.uniform(-85.0, 85.0, 2000), rng.uniform(-180.0, 180.0, 2000), rng.uniform(-50.0, 500.0, 2000)
+    lat, lon = lat0 + rng.normal(0.0, 0.4, 2000), wrap_lon_deg(lon0 + rng.normal(0.0, 0.4, 2000))
+
+    north, east = geodetic_to_ne_m(lat, lon, lat0, lon0, h0)
+    ref_n, ref_e, _ = pymap3d.geodetic2ned(lat, lon, h0, lat0, lon0, h0)
 
     np.testing.assert_allclose(north, ref_n, rtol=0.0, atol=1e-9)
     np.testing.assert_allclose(east, ref_e, rtol=0.0, atol=1e-9)

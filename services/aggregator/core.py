@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import msgspec
 
-from schemas.codec import decode_finite
+from schemas.codec import DecodeError, decode_finite
 from schemas.keys import BadKey, parse_vessel_key
 from schemas.messages import Alert, FaultEstimate, FleetStatus, VesselHealth, VesselStatus
 from services.aggregator.journal import Journal
@@ -209,10 +209,10 @@ class AggregatorCore:
         if kind is None:  # not a key the aggregator subscribes to
             self.refused("unexpected_topic", f"a sample on {key}")
             return []
-        message = decode_finite(
-            payload, encoding, kind, lambda reason, detail: self.refused(reason, f"{detail} on {key}")
-        )
-        if message is None:
+        try:
+            message = decode_finite(payload, encoding, kind)
+        except DecodeError as error:
+            self.refused(error.reason, f"{kind.__name__}: {error} on {key}")
             return []
         if message.vessel != vessel:  # the key says who it is; a payload that disagrees is refused
             self.refused("vessel_mismatch", f"{kind.__name__} on {key}: names {message.vessel!r}")

@@ -28,13 +28,14 @@ def full_budget(rate_hz: float, burst_s: float) -> Budget:
     return Budget(tokens=capacity(rate_hz, burst_s))
 
 
-def admit(budget: Budget, t_s: float, rate_hz: float, burst_s: float) -> bool:
-    """Spend a token for a message at vessel time t_s, or refuse it (False). Time gained since
+def admit(budget: Budget, t_s: float, rate_hz: float, capacity_msgs: float) -> bool:
+    """Spend a token for a message at vessel time t_s, or refuse it (False); the bucket holds
+    ``capacity_msgs`` (``capacity``: computed once a batch, not per message). Time gained since
     the last message refills the bucket; older messages refill nothing, but as many in a row as
     restart the twin's clock restart the bucket's too."""
     if budget.t_s is None or t_s >= budget.t_s:
         if budget.t_s is not None:
-            budget.tokens = min(capacity(rate_hz, burst_s), budget.tokens + (t_s - budget.t_s) * rate_hz)
+            budget.tokens = min(capacity_msgs, budget.tokens + (t_s - budget.t_s) * rate_hz)
         budget.t_s, budget.behind = t_s, 0
     else:
         budget.behind += 1

@@ -20,7 +20,6 @@ frozen (hull "learned") and the vessel's twin restarts on it.
 """
 
 import collections
-import functools
 import logging
 import math
 import operator
@@ -38,7 +37,7 @@ from schemas.messages import (
     WorkerStats,
 )
 from services.burstlog import BurstLog
-from services.estimator.budget import Budget, admit, full_budget
+from services.estimator.budget import Budget, admit, capacity, full_budget
 from services.estimator.hulls import HullStore
 from services.estimator.limits import VesselLimits
 from services.estimator.rendezvous import owner
@@ -228,7 +227,8 @@ class EstimatorCore:
         decoding)."""
         routes, vessels, queue, waiting = self._routes, self.vessels, self._queue, self._waiting
         horizon = wall_s + MAX_AHEAD_OF_WALL_S  # a day past our clock is a broken receiver, not a vessel
-        rate, burst_s, backlog = self._rates[rank], self.limits.burst_s, self.limits.backlog
+        rate, backlog = self._rates[rank], self.limits.backlog
+        cap = capacity(rate, self.limits.burst_s)
         for key, payload, encoding in samples:
             vessel = routes[key] if key in routes else self._route(key, topic)
             if vessel is None:
@@ -239,12 +239,14 @@ class EstimatorCore:
             if waiting[vessel] >= backlog:  # refused unread: a flood costs no decoding past this
                 self._refuse(vessel, topic, "backlog_full", f"{kind.__name__}: {backlog} messages already wait")
                 continue
-            message = decode_finite(payload, encoding, kind, functools.partial(self._refuse, vessel, topic))
-            if message is None:
+            try:
+                message = decode_finite(payload, encoding, kind)
+            except DecodeError as error:
+                self._refuse(vessel, topic, error.reason, f"{kind.__name__}: {error}")
                 continue
             if message.t_s > horizon:
                 self._refuse(vessel, topic, "future_timestamp", f"t_s {message.t_s}, a day past our clock")
-            elif not admit(state.budgets[rank], message.t_s, rate, burst_s):
+            elif not admit(state.budgets[rank], message.t_s, rate, cap):
                 self._refuse(vessel, topic, "rate_limited", f"{kind.__name__} beyond {rate:g} a vessel second")
             else:
                 waiting[vessel] += 1

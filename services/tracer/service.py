@@ -13,7 +13,7 @@ import time
 import rerun as rr
 import zenoh
 
-from schemas.codec import decode_finite
+from schemas.codec import DecodeError, decode_finite
 from schemas.keys import BadKey, parse_vessel_key
 from services.burstlog import Refusals
 from services.metrics import DEFAULT_HOST, TracerMetrics
@@ -60,13 +60,10 @@ def run_tracer(
                     continue  # fleet/status and other keys are not traced
                 if topic not in TOPICS:
                     continue
-                message = decode_finite(
-                    sample.payload.to_bytes(),
-                    str(sample.encoding),
-                    TOPICS[topic],
-                    lambda reason, detail: refused(reason, f"{detail} on {sample.key_expr}"),
-                )
-                if message is None:
+                try:
+                    message = decode_finite(sample.payload.to_bytes(), str(sample.encoding), TOPICS[topic])
+                except DecodeError as error:
+                    refused(error.reason, f"{TOPICS[topic].__name__}: {error} on {sample.key_expr}")
                     continue
                 try:
                     fleet.message(topic, vessel, message)

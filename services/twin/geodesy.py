@@ -1,19 +1,25 @@
 """Local North-East frames for one vessel (DESIGN 3.1).
 
 Each vessel gets a local North-East-Down frame tangent to the WGS-84 ellipsoid at its
-origin (its first fix, or a configured point). The default path is pymap3d's exact
-``geodetic2ned``/``ned2geodetic``; the paper's flat-earth eqs 27-28 are kept as an option
-for parity with the authors' code.
+origin (its first fix, or a configured point). The default path is the exact WGS-84
+transformation, pymap3d's ``geodetic2ned``/``ned2geodetic``: to the frame as a compiled loop
+over the points (pymap3d's operations in its order, held to it by tests/test_geodesy.py), since
+pymap3d's numpy calls cost ~200 us a call however few points a fleet's step holds; back from
+it by pymap3d itself. The paper's flat-earth eqs 27-28 are kept as an option for parity with
+the authors' code.
 """
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import pymap3d
 
 WGS84_A_M = 6378137.0
 WGS84_E2 = 6.69437999014e-3  # first eccentricity squared
 WGS84 = pymap3d.Ellipsoid.from_name("wgs84")  # pymap3d's default, built once (it is rebuilt per call otherwise)
+_A_M, _B_M = WGS84.semimajor_axis, WGS84.semiminor_axis
 
 
 def meridian_radius_m(lat0_deg: float) -> float:
@@ -36,8 +42,37 @@ def geodetic_to_ne_m(lat_deg, lon_deg, lat0_deg, lon0_deg, h0_m, flat_earth: boo
         r_n = prime_vertical_radius_m(lat0_deg) + h0_m
         d_lon = (np.asarray(lon_deg) - lon0_deg + 180.0) % 360.0 - 180.0
         return np.radians(np.asarray(lat_deg) - lat0_deg) * r_m, np.radians(d_lon) * r_n * np.cos(np.radians(lat0_deg))
-    n, e, _ = pymap3d.geodetic2ned(lat_deg, lon_deg, h0_m, lat0_deg, lon0_deg, h0_m, ell=WGS84)
-    return n, e
+    columns = [np.asarray(c, dtype=float) for c in (lat_deg, lon_deg, lat0_deg, lon0_deg, h0_m)]
+    if any(c.shape != columns[0].shape for c in columns):  # a fleet's columns are alike already
+        columns = np.broadcast_arrays(*columns)
+    north, east = np.empty(columns[0].shape), np.empty(columns[0].shape)
+    _tangent_ne_m(*(c.ravel() for c in columns), north.reshape(-1), east.reshape(-1))
+    return north[()], east[()]
+
+
+@numba.njit(cache=True)
+def _ecef_m(lat_rad, lon_rad, h_m):
+    """pymap3d's geodetic2ecef on WGS-84: N, the prime vertical radius, as a^2 / hypot."""
+    n = _A_M**2 / math.hypot(_A_M * math.cos(lat_rad), _B_M * math.sin(lat_rad))
+    return (
+        (n + h_m) * math.cos(lat_rad) * math.cos(lon_rad),
+        (n + h_m) * math.cos(lat_rad) * math.sin(lon_rad),
+        (n * (_B_M / _A_M) ** 2 + h_m) * math.sin(lat_rad),
+    )
+
+
+@numba.njit(cache=True)
+def _tangent_ne_m(lat_deg, lon_deg, lat0_deg, lon0_deg, h_m, north, east):
+    """pymap3d's geodetic2ned per point (at the origin's height ``h_m``): the ECEF difference
+    to the origin turned into the origin's frame (uvw2enu)."""
+    for i in range(len(lat_deg)):
+        lat0, lon0 = math.radians(lat0_deg[i]), math.radians(lon0_deg[i])
+        x, y, z = _ecef_m(math.radians(lat_deg[i]), math.radians(lon_deg[i]), h_m[i])
+        x0, y0, z0 = _ecef_m(lat0, lon0, h_m[i])
+        u, v, w = x - x0, y - y0, z - z0
+        t = math.cos(lon0) * u + math.sin(lon0) * v
+        east[i] = -math.sin(lon0) * u + math.cos(lon0) * v
+        north[i] = -math.sin(lat0) * t + math.cos(lat0) * w
 
 
 @dataclass(frozen=True, slots=True)
