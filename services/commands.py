@@ -118,6 +118,12 @@ def add_parsers(sub) -> None:
         "--keys", default="fleet/*", help="vessels to listen to, a key expression for fleet/<v> (default fleet/*)"
     )
     est.add_argument(
+        "--step-period",
+        type=float,
+        help=f"wall seconds between steps while samples flow: longer costs less CPU a fix and adds latency "
+        f"(default {e.step_period:g})",
+    )
+    est.add_argument(
         "--max-fix-rate",
         type=float,
         help=f"fixes a vessel second admitted per vessel, beyond which they are refused as rate_limited "
@@ -254,7 +260,7 @@ def run_estimator_cmd(args) -> int:
     )
     stop = stop_on_signals()
     with _session(args) as session:
-        run_estimator(session, core, stop, keys=args.keys, **_serving(args))
+        run_estimator(session, core, stop, keys=args.keys, batch_s=s.step_period, **_serving(args))
     return 0
 
 

@@ -64,9 +64,9 @@ METRIC_NAMES: dict[str, list[str]] = {
 # learning: the hull, nothing judged
 TWIN_STATUSES = ("warming_up", "ok", "no_excitation", "reset", "hull_out_of_range", "learning")
 ALERT_STATES = ("pending", "firing", "stale")  # the active ones
-# a step is a few ms of samples (BATCH_S) and the twin's work on them: 0.5 ms to 2.5 s
+# a step is a few ms of samples (STEP_PERIOD_S) and the twin's work on them: 0.5 ms to 2.5 s
 STEP_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
-# a fix waits for its step (BATCH_S) and for the step before it: ms normally, seconds in a backlog
+# a fix waits for its step (STEP_PERIOD_S) and for the step before it: ms normally, seconds in a backlog
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 
 

@@ -25,7 +25,7 @@ import msgspec.inspect as mi
 from schemas.keys import VESSEL_ID
 from services.aggregator.alertmanager import RESEND_S
 from services.alerting.rule import CRITICAL_LOSS, WARNING_LOSS
-from services.estimator.limits import Positive, VesselLimits
+from services.estimator.limits import STEP_PERIOD_S, Positive, VesselLimits
 
 # \A..\Z: msgspec searches the pattern, and "$" would let a trailing newline in
 Id = Annotated[str, msgspec.Meta(pattern=rf"\A{VESSEL_ID.pattern}\Z")]
@@ -50,6 +50,7 @@ class EstimatorSettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
     max_fix_rate: Positive = VesselLimits().fix_rate_hz
     max_command_rate: Positive = VesselLimits().command_rate_hz
     current: bool = False  # judge each vessel in the water's current found from its turns (docs/design.md 3.1b)
+    step_period: Seconds = STEP_PERIOD_S  # wall seconds between steps: longer, less CPU a fix, more latency
 
 
 class AggregatorSettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):

@@ -20,6 +20,7 @@ KEYS = {
     "lost_fixes",
     "latency_ms",
     "raw_zenoh_msgs_per_s",
+    "receive_cpu_us_per_message",
     "ratio_to_raw",
     "worker_cpu_s",
     "worker_cpu_us_per_fix",
@@ -74,6 +75,7 @@ def test_a_few_hundred_vessels_report_the_generator_and_are_dated_by_the_schedul
     assert got["estimates"] > 0 and got["estimates_off_schedule"] == 0  # latency is from the planned t_s
     assert len(got["load_average"]["start"]) == len(got["load_average"]["end"]) == 3
     assert got["raw_offered_msgs_per_s"] > 0 and got["ratio_to_raw"] > 0
+    assert got["receive_cpu_us_per_message"] > 0  # every message was received and its CPU counted
 
 
 @pytest.mark.parametrize("encoding", [JSON, MSGPACK])

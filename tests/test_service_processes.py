@@ -39,7 +39,7 @@ def test_operator_commands_and_a_clean_sigterm(router, tmp_path):
     watch = zenoh.open(zenoh_config(connect=[router]))
     services = [
         start("aggregator", "--connect", router, "--journal", journal, "--log-format", "json"),
-        start("estimator", "--connect", router, "--id", "w1"),
+        start("estimator", "--connect", router, "--id", "w1", "--step-period", "0.02"),  # a slower step, the same alert
     ]
     try:
         assert shore_up(watch, ["w1"])  # both up, their subscriptions in the router

@@ -48,12 +48,13 @@ def test_the_defaults_are_the_structs():
         silence=[],
     )
     est = load_settings(EstimatorSettings, "estimator")
-    assert (est.hulls, est.publish_period, est.learn, est.max_fix_rate, est.max_command_rate) == (
+    assert (est.hulls, est.publish_period, est.learn, est.max_fix_rate, est.max_command_rate, est.step_period) == (
         None,
         1.0,
         0.0,
         25.0,
         50.0,
+        0.005,
     )
     assert est.id == re.sub(r"[^a-z0-9-]", "-", f"{socket.gethostname().lower()}-{os.getpid()}")
 
@@ -132,11 +133,19 @@ def test_the_flags_keep_their_names_and_append(tmp_path):
             "10",
             "--max-command-rate",
             "20",
+            "--step-period",
+            "0.02",
         ]
     )
     got = load_settings(EstimatorSettings, "estimator", None, vars(args))
     assert got == EstimatorSettings(
-        id="w-1", hulls="h", publish_period=0.0, learn=120.0, max_fix_rate=10.0, max_command_rate=20.0
+        id="w-1",
+        hulls="h",
+        publish_period=0.0,
+        learn=120.0,
+        max_fix_rate=10.0,
+        max_command_rate=20.0,
+        step_period=0.02,
     )
 
 

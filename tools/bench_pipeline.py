@@ -32,7 +32,9 @@ a measuring subscriber on fleet/*/fault in this process. Prints one JSON object:
 - raw_zenoh_msgs_per_s: the same encoded payloads, publishers unpaced, into the same number of
   receiver processes that only count (the denominator); raw_offered_msgs_per_s: what those
   publishers put; ratio_to_raw: processed fixes over the raw fixes per second (each fix travels
-  with one command in both);
+  with one command in both); receive_cpu_us_per_message: the CPU (all threads) a message of one
+  receiver taking the paced load through the worker's own subscribers and unpacking and doing
+  nothing else, the floor under worker_cpu_us_per_fix (a fix comes with a command: two messages);
 - load_average {start, end}: os.getloadavg(), what else the machine was running;
 - worker_cpu_s, rss_mb (per worker), rss_per_vessel_kb: resident growth from the idle worker;
   worker_cpu_us_per_fix: the workers' CPU (all their threads, Zenoh's too) per processed fix, so
@@ -66,7 +68,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's
 from schemas.codec import JSON, MSGPACK, decode  # noqa: E402
 from schemas.keys import WORKERS, all_vessels, vessel_key  # noqa: E402
 from schemas.messages import FaultEstimate, WorkerStats  # noqa: E402
-from services.estimator.service import BATCH_S  # noqa: E402
+from services.estimator.limits import STEP_PERIOD_S  # noqa: E402
+from services.estimator.service import samples_of, subscribe_vessels  # noqa: E402
 from services.runtime import drain, free_tcp_endpoint, zenoh_config  # noqa: E402
 from tools import loadgen, machine  # noqa: E402
 
@@ -125,24 +128,31 @@ def estimate(endpoint, lease_s, worker, publish_period_s, batch_s, stop) -> None
         run_estimator(session, EstimatorCore(worker, publish_period_s=publish_period_s), stop, batch_s=batch_s)
 
 
-def count_raw(endpoint, lease_s, stop, ready, done) -> None:
-    """What a worker receives, counted and dropped: the transport alone."""
+def count_raw(endpoint, lease_s, stop, ready, done, as_worker: bool = False) -> None:
+    """What a worker receives, counted and dropped: the transport alone. ``as_worker``: through
+    the worker's own subscribers and unpacking (services/estimator/service.py), which is what
+    a worker spends before any logic. Reports (messages, first and last arrival wall s, the
+    process's CPU s, Zenoh's threads too, from the first message to the last)."""
     with zenoh.open(_config(endpoint, lease_s)) as session:
-        channels = [
-            session.declare_subscriber(all_vessels(t), zenoh.handlers.FifoChannel(200000))
-            for t in ("gnss", "propulsion")
-        ]
+        if as_worker:
+            channels, take = subscribe_vessels(session), samples_of
+        else:
+            fifo = zenoh.handlers.FifoChannel
+            channels = [session.declare_subscriber(all_vessels(t), fifo(200000)) for t in ("gnss", "propulsion")]
+            take = lambda channel: list(drain(channel))  # noqa: E731
         ready.set()
-        got, first, last = 0, None, None
+        got, first, last, cpu_first, cpu_last = 0, None, None, 0.0, 0.0
         while not stop.is_set():
-            n = sum(1 for ch in channels for _ in drain(ch))
+            n = sum(len(take(ch)) for ch in channels)
             if n:
-                last = time.time()
-                first = first or last
-                got += n
+                last, cpu_last = time.time(), _process_cpu_s()
+                if first is None:  # the CPU from the first batch on: what came before it is setup
+                    first, cpu_first = last, cpu_last
+                else:
+                    got += n
             else:
                 time.sleep(0.001)
-    done.put((got, first, last))
+    done.put((got, first, last, cpu_last - cpu_first))
 
 
 class Watch:
@@ -320,27 +330,44 @@ def _wait(predicate, timeout_s: float, poll_s: float = 0.2):
     return predicate()
 
 
+def _raw_receivers(ctx, endpoint, args, names, receivers: int, duration_s: float, unpaced: bool, as_worker: bool):
+    """Receiver processes taking the publishers' load; their count_raw reports and the
+    publishers' (fixes sent, seconds)."""
+    stop, done, procs = ctx.Event(), ctx.Queue(), []
+    for _ in range(receivers):
+        ready = ctx.Event()
+        p = ctx.Process(target=count_raw, args=(endpoint, args.lease, stop, ready, done, as_worker))
+        p.start()
+        ready.wait(60)
+        procs.append(p)
+    time.sleep(0.5)  # subscriptions reach the router
+    pubs, pub_done, _ = _start_publishers(ctx, endpoint, args, names, duration_s, args.rate, unpaced=unpaced)
+    sent = _join_publishers(pubs, pub_done)
+    time.sleep(1.0)
+    stop.set()
+    counts = [done.get(timeout=60) for _ in procs]
+    for p in procs:
+        p.join()
+    return counts, sent
+
+
 def measure_raw(ctx, endpoint, args, names) -> tuple[float, float]:
     """Messages per second the receivers take when the publishers put the same encoded
     messages as fast as they can, and the messages per second the publishers put."""
-    stop, done, receivers = ctx.Event(), ctx.Queue(), []
-    for _ in range(args.workers):
-        ready = ctx.Event()
-        p = ctx.Process(target=count_raw, args=(endpoint, args.lease, stop, ready, done))
-        p.start()
-        ready.wait(60)
-        receivers.append(p)
-    time.sleep(0.5)  # subscriptions reach the router
-    procs, pub_done, _ = _start_publishers(ctx, endpoint, args, names, min(args.duration, 5.0), args.rate, unpaced=True)
-    sent, seconds = _join_publishers(procs, pub_done)
-    time.sleep(1.0)
-    stop.set()
-    counts = [done.get(timeout=60) for _ in receivers]
-    for p in receivers:
-        p.join()
+    counts, (sent, seconds) = _raw_receivers(
+        ctx, endpoint, args, names, args.workers, min(args.duration, 5.0), unpaced=True, as_worker=False
+    )
     got = sum(c[0] for c in counts)
     spans = [c[2] - c[1] for c in counts if c[1] is not None and c[2] > c[1]]
     return (got / max(spans) if spans else 0.0), 2 * sent / seconds
+
+
+def measure_receive_cpu(ctx, endpoint, args, names) -> float | None:
+    """CPU microseconds a message of one receiver that takes the paced load through the
+    worker's own subscribers and unpacking, and nothing more: the floor of a worker's cost."""
+    counts, _ = _raw_receivers(ctx, endpoint, args, names, 1, min(args.duration, 10.0), unpaced=False, as_worker=True)
+    got, _, _, cpu_s = counts[0]
+    return round(1e6 * cpu_s / got, 2) if got else None
 
 
 def run(args) -> dict:
@@ -366,6 +393,7 @@ def run(args) -> dict:
     with zenoh.open(_config(endpoint, args.lease, mode="router")), zenoh.open(_config(endpoint, args.lease)) as session:
         raw, raw_offered = measure_raw(ctx, endpoint, args, names)
         result["raw_zenoh_msgs_per_s"], result["raw_offered_msgs_per_s"] = round(raw), round(raw_offered)
+        result["receive_cpu_us_per_message"] = measure_receive_cpu(ctx, endpoint, args, names)
         watch = Watch(session)
         stops = {f"w{k}": ctx.Event() for k in range(args.workers)}
         workers = {
@@ -479,7 +507,7 @@ def main() -> None:
     parser.add_argument("--lease", type=float, default=10.0, help="Zenoh lease, s (the default of Zenoh)")
     parser.add_argument("--encoding", default=JSON, choices=(JSON, MSGPACK))
     parser.add_argument(
-        "--batch-ms", type=float, default=1000.0 * BATCH_S, help="the workers' step interval while samples flow"
+        "--batch-ms", type=float, default=1000.0 * STEP_PERIOD_S, help="the workers' step interval while samples flow"
     )
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     args = parser.parse_args()

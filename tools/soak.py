@@ -35,7 +35,7 @@ from bench_pipeline import (
 )
 
 from schemas.codec import JSON
-from services.estimator.service import BATCH_S
+from services.estimator.limits import STEP_PERIOD_S
 from services.runtime import free_tcp_endpoint
 
 
@@ -55,7 +55,7 @@ def run(args) -> dict:
     samples: list[dict] = []
     with zenoh.open(_config(endpoint, args.lease, mode="router")), zenoh.open(_config(endpoint, args.lease)) as session:
         stop = ctx.Event()
-        worker = ctx.Process(target=estimate, args=(endpoint, args.lease, "soak", 1.0, BATCH_S, stop))
+        worker = ctx.Process(target=estimate, args=(endpoint, args.lease, "soak", 1.0, STEP_PERIOD_S, stop))
         worker.start()
         try:
             if not _wait(lambda: _all_up(query_stats(session), 1), 60.0):

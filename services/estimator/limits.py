@@ -1,11 +1,15 @@
-"""What one vessel may cost an estimator worker: apart from services.estimator.core, so that the
-settings (and the CLI's help texts built from them) read the defaults without importing the twin."""
+"""What one vessel may cost an estimator worker, and how often the worker steps: apart from
+services.estimator, so that the settings (and the CLI's help texts built from them) read the
+defaults without importing the twin or Zenoh."""
 
 from typing import Annotated
 
 import msgspec
 
 Positive = Annotated[float, msgspec.Meta(gt=0)]
+# wall seconds a step's samples gather while they flow (at 10 000 fixes/s: 50 fixes and their
+# commands); a step costs ~1-2 ms however few fixes it holds (docs/benchmarks.md)
+STEP_PERIOD_S = 0.005
 
 
 class VesselLimits(msgspec.Struct, frozen=True, kw_only=True):

@@ -22,6 +22,7 @@ from schemas.codec import JSON, encode
 from schemas.keys import WORKERS, BadKey, all_vessels, parse_worker_key, vessel_key, worker_key
 from schemas.messages import FaultEstimate
 from services.estimator.core import EstimatorCore
+from services.estimator.limits import STEP_PERIOD_S
 from services.metrics import DEFAULT_HOST, EstimatorMetrics
 from services.runtime import drain
 
@@ -29,7 +30,6 @@ log = logging.getLogger("propwatch.estimator")
 
 MEMBERSHIP_SETTLE_S = 0.5  # hear the other workers before claiming any vessel
 BATCH = 5000  # samples per channel per step: large enough to batch, small enough to answer queries soon
-BATCH_S = 0.005  # wall seconds a step's samples gather (at 10 000 fixes/s: 50 fixes and their commands)
 
 
 @functools.lru_cache(maxsize=65536)
@@ -47,6 +47,21 @@ def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def subscribe_vessels(session: zenoh.Session, keys: str = "fleet/*") -> tuple:
+    """The (propulsion, gnss) advanced subscribers a worker receives vessels' messages on."""
+    fifo = zenoh.handlers.FifoChannel
+    recovery = zenoh.ext.RecoveryConfig(heartbeat=True)  # a gap shows in the next sample or heartbeat
+    return tuple(
+        zenoh.ext.declare_advanced_subscriber(session, f"{keys}/{topic}", fifo(200000), recovery=recovery)
+        for topic in ("propulsion", "gnss")
+    )
+
+
+def samples_of(channel, limit: int = BATCH) -> list[tuple[str, bytes, str]]:
+    """What a channel holds now (at most ``limit``) as the core takes it: (key, payload, encoding)."""
+    return [(str(s.key_expr), s.payload.to_bytes(), str(s.encoding)) for s in drain(channel, limit)]
+
+
 def run_estimator(
     session: zenoh.Session,
     core: EstimatorCore,
@@ -54,7 +69,7 @@ def run_estimator(
     poll_s: float = 0.01,
     encoding: str = JSON,
     keys: str = "fleet/*",
-    batch_s: float = BATCH_S,
+    batch_s: float = STEP_PERIOD_S,
     metrics_port: int = 0,
     metrics_host: str = DEFAULT_HOST,
 ) -> None:
@@ -66,9 +81,7 @@ def run_estimator(
     if not keys.startswith("fleet/") or keys.count("/") != 1:
         raise ValueError(f"--keys must be a key expression for fleet/<vessel>, e.g. fleet/*, got {keys!r}")
     fifo = zenoh.handlers.FifoChannel
-    recovery = zenoh.ext.RecoveryConfig(heartbeat=True)  # a gap shows in the next sample or heartbeat
-    gnss = zenoh.ext.declare_advanced_subscriber(session, f"{keys}/gnss", fifo(200000), recovery=recovery)
-    commands = zenoh.ext.declare_advanced_subscriber(session, f"{keys}/propulsion", fifo(200000), recovery=recovery)
+    commands, gnss = subscribe_vessels(session, keys)
     faults = session.declare_subscriber(all_vessels("fault"), fifo(50000))
     members = session.liveliness().declare_subscriber(f"{WORKERS}/*", fifo(1000), history=True)
     token = session.liveliness().declare_token(worker_key(core.worker))
@@ -103,7 +116,7 @@ def run_estimator(
                 (commands, core.ingest_commands, metrics.commands_received),
                 (gnss, core.ingest_fixes, metrics.fixes_received),
             ):
-                samples = [(str(s.key_expr), s.payload.to_bytes(), str(s.encoding)) for s in drain(channel, BATCH)]
+                samples = samples_of(channel)
                 busy |= bool(samples)
                 received.inc(len(samples))
                 ingest(samples, now)
