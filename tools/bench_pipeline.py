@@ -131,8 +131,9 @@ def estimate(endpoint, lease_s, worker, publish_period_s, batch_s, stop) -> None
 def count_raw(endpoint, lease_s, stop, ready, done, as_worker: bool = False) -> None:
     """What a worker receives, counted and dropped: the transport alone. ``as_worker``: through
     the worker's own subscribers and unpacking (services/estimator/service.py), which is what
-    a worker spends before any logic. Reports (messages, first and last arrival wall s, the
-    process's CPU s, Zenoh's threads too, from the first message to the last)."""
+    a worker spends before any logic, polling as often as a worker steps. Reports (messages,
+    first and last arrival wall s, the process's CPU s, Zenoh's threads too, from the first
+    message to the last)."""
     with zenoh.open(_config(endpoint, lease_s)) as session:
         if as_worker:
             channels, take = subscribe_vessels(session), samples_of
@@ -150,8 +151,8 @@ def count_raw(endpoint, lease_s, stop, ready, done, as_worker: bool = False) -> 
                     first, cpu_first = last, cpu_last
                 else:
                     got += n
-            else:
-                time.sleep(0.001)
+            if as_worker or not n:  # a worker waits a step period between its batches
+                time.sleep(STEP_PERIOD_S if as_worker else 0.001)
     done.put((got, first, last, cpu_last - cpu_first))
 
 

@@ -164,3 +164,12 @@ def load(source: str):
 def contiguous(a, dtype=float) -> np.ndarray:
     """Every call with the same array layout, so numba compiles one signature."""
     return np.ascontiguousarray(a, dtype=dtype)
+
+
+def stack_columns(columns, dtype=float) -> np.ndarray:
+    """(k, n), C-contiguous, from n columns of k: np.stack(axis=1) at a quarter of its cost on
+    the few rows of a fleet's step."""
+    out = np.empty((len(columns[0]), len(columns)), dtype)
+    for j, column in enumerate(columns):
+        out[:, j] = column
+    return out

@@ -23,7 +23,7 @@ import numpy as np
 from services.twin.aekf import AekfBank, AekfConfig
 from services.twin.checks import FIX_REASONS, MAX_RPM, fix_codes
 from services.twin.columns import Columns
-from services.twin.compiled import contiguous
+from services.twin.compiled import contiguous, stack_columns
 from services.twin.current import CurrentConfig, current_columns, to_water_frame
 from services.twin.geodesy import NedOrigin, geodetic_to_ne_m
 from services.twin.inputs import InputConfig, input_columns, saturate, update_inputs
@@ -311,7 +311,7 @@ class TwinGroup:
         )
         r_extra = np.zeros((len(s), self.bank.m))
         r_extra[:, self._course_row] = self._course_extra_var(speed, low_speed)
-        y = np.stack([north, east, speed, course], axis=1)
+        y = stack_columns((north, east, speed, course))
         return self._finish(reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull, current)
 
     def _set_origins(self, s, lat_deg, lon_deg) -> None:
@@ -330,7 +330,7 @@ class TwinGroup:
         its state on it, and what it learned of the faults stays."""
         k = len(slots)
         no = np.zeros(k, bool)
-        fix = np.stack([t_s, lat_deg, lon_deg, sog_mps, cog_deg], axis=1)
+        fix = stack_columns((t_s, lat_deg, lon_deg, sog_mps, cog_deg))
         codes, restart, dt = np.empty(k, np.int64), np.empty(k, bool), np.full(k, np.nan)
         given_inputs, values = (no, fix[:, :2]) if inputs is None else (inputs[1], np.asarray(inputs[0], dtype=float))
         rpm, given, meas = commands
@@ -345,7 +345,7 @@ class TwinGroup:
     def _gnss_inputs(self, a, r, inputs) -> np.ndarray:
         """The kinematic model's u for the steps that end at these fixes: the GNSS-derived (a, r),
         or the supplied inputs where given."""
-        u = np.stack([a, r], axis=1)
+        u = stack_columns((a, r))
         if inputs is None:
             return u
         cfg = self.config.inputs  # supplied inputs are saturated like derived ones (eqs 7-8)
@@ -359,27 +359,18 @@ class TwinGroup:
         result = bank.step(s, y, u, dt, r_extra, restart=started)
         if result.reset.any():
             np.add.at(cols.resets, s[result.reset], 1)
-        warm = np.empty(len(s), bool)
-        _warm_rows(
-            s, t, started, result.reset, cols.fixes_since_start, cols.t_start, cfg.warmup_fixes, cfg.warmup_s, warm
-        )
-        stepped = np.where(result.frozen | low_speed, 2, 1)
-        # the measured SOG, as the range was learned on: a hull used far outside its range can
-        # drive the filter's speed state anywhere (seen: 0.6 m/s in the state at 1.5 m/s SOG)
-        stepped = np.where(_outside_hull(hull.u_min_mps, hull.u_max_mps, y[:, 2]), 4, stepped)
-        # warming_up (0) also on a (re)start: nothing stepped
-        status = np.where(started, 0, np.where(result.reset, 3, np.where(warm, stepped, 0)))
         theta, std, level = result.theta, result.theta_std, result.excitation
         if self.otter:
             loss, loss_std, seen = theta, std, np.ones(theta.shape, bool)
         else:
             loss, loss_std, seen = self._kinematic_losses(theta, std, u, result.x[:, 2], hull)
-        # judged once theta is pinned: the otter's theta is the propellers'; both sides of the
-        # kinematic model rest on both of its directions (its loss_std, propagated through the
-        # mapping, is small wherever the mapping ignores theta, which is no knowledge of it)
-        trusted = std <= cfg.trust_std
-        stepped = (status == 1) | (status == 2) | (status == 4)  # not np.isin: ~100x slower on a batch
-        judged = stepped[:, None] & (trusted if self.otter else trusted.all(axis=1)[:, None])
+        status, judged = np.empty(len(s), np.int64), np.empty(theta.shape, bool)
+        _judge_rows(
+            *(s, t, started, result.reset, result.frozen, low_speed, contiguous(y[:, 2])),
+            *(contiguous(hull.u_min_mps), contiguous(hull.u_max_mps), std),
+            *(cfg.trust_std, not self.otter, cols.fixes_since_start, cols.t_start, cfg.warmup_fixes, cfg.warmup_s),
+            *(status, judged),
+        )
         return FedFixes(
             model=self.model,
             reason=reasons,
@@ -434,21 +425,63 @@ COMMAND_REASONS = ("bad_command", "command_out_of_range", "command_time_ahead")
 
 
 @numba.njit(cache=True)
-def _warm_rows(slots, t_s, started, reset, fixes_since_start, t_start, warmup_fixes, warmup_s, warm):
-    """Per fix in row order: its vessel's fixes and time since its history (re)started, and
-    whether both have reached the warm-up."""
+def _judge_rows(
+    slots,
+    t_s,
+    started,
+    reset,
+    frozen,
+    low_speed,
+    sog_mps,
+    u_min_mps,
+    u_max_mps,
+    theta_std,
+    trust_std,
+    all_sides,
+    fixes_since_start,
+    t_start,
+    warmup_fixes,
+    warmup_s,
+    status,
+    judged,
+):
+    """Per fix in row order: its vessel's fixes and time since its history (re)started, its
+    status (into STATUSES) and, per theta direction, whether its estimate is judged.
+
+    warming_up on a (re)start and until both warm-up counts are reached; reset when the step
+    went non-finite; hull_out_of_range when the measured SOG, as the range was learned on, is
+    beyond the hull's speeds (a hull used far outside its range can drive the filter's speed
+    state anywhere: seen, 0.6 m/s in the state at 1.5 m/s SOG); no_excitation when the filter
+    froze theta or the course is held; else ok. A stepped fix is judged where theta is pinned
+    (std within ``trust_std``): the otter's theta is the propellers'; both sides of the
+    kinematic model (``all_sides``) rest on both of its directions, so on all of them (its
+    loss_std, propagated through the mapping, is small wherever the mapping ignores theta, which
+    is no knowledge of it)."""
     for i in range(slots.shape[0]):
         s = slots[i]
         if started[i] or reset[i]:
             fixes_since_start[s], t_start[s] = 1, t_s[i]
         else:
             fixes_since_start[s] += 1
-        warm[i] = fixes_since_start[s] >= warmup_fixes and t_s[i] - t_start[s] >= warmup_s
-
-
-def _outside_hull(u_min_mps, u_max_mps, speed_mps) -> np.ndarray:
-    """Whether each vessel runs beyond the speeds its hull was learned at."""
-    return (speed_mps < u_min_mps - HULL_SPEED_MARGIN_MPS) | (speed_mps > u_max_mps + HULL_SPEED_MARGIN_MPS)
+        warm = fixes_since_start[s] >= warmup_fixes and t_s[i] - t_start[s] >= warmup_s
+        if started[i]:
+            status[i] = 0
+        elif reset[i]:
+            status[i] = 3
+        elif not warm:
+            status[i] = 0
+        elif sog_mps[i] < u_min_mps[i] - HULL_SPEED_MARGIN_MPS or sog_mps[i] > u_max_mps[i] + HULL_SPEED_MARGIN_MPS:
+            status[i] = 4
+        elif frozen[i] or low_speed[i]:
+            status[i] = 2
+        else:
+            status[i] = 1
+        stepped = status[i] == 1 or status[i] == 2 or status[i] == 4
+        pinned = True
+        for j in range(theta_std.shape[1]):
+            pinned = pinned and theta_std[i, j] <= trust_std
+        for j in range(theta_std.shape[1]):
+            judged[i, j] = stepped and (pinned if all_sides else theta_std[i, j] <= trust_std)
 
 
 def _commands(commands, k: int) -> tuple:
