@@ -29,7 +29,8 @@ from services.logs import LogCommand, LogFix, NmeaStream, NoUsableFix
 from services.logs.csvlog import read_csv
 from services.logs.nmealog import COMMAND_REASONS, DATE_WAIT_S, EPOCH_REASONS, SENTENCE_REASONS
 from services.profile import OTTER, Thruster, VesselProfile
-from services.twin.twin import MAX_RPM, FixRejected, Twin, TwinConfig
+from services.twin.checks import MAX_RPM
+from services.twin.twin import FixRejected, Twin, TwinConfig
 from services.vessel.sources import gnss_fix
 from tests.cores import ingest_command, ingest_fix
 

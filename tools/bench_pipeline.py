@@ -121,11 +121,16 @@ def publish(endpoint, lease_s, names, ready, go, unpaced_s, done) -> None:
 
 
 def estimate(endpoint, lease_s, worker, publish_period_s, batch_s, stop) -> None:
+    """A worker process, stopped by the multiprocessing event ``stop``. Its loop waits on a
+    threading.Event, as the service's does (services/runtime.py stop_on_signals): waiting on the
+    multiprocessing one at every step cost the worker 13 % of its CPU at 2 000 fixes/s (py-spy)."""
     from services.estimator.core import EstimatorCore
     from services.estimator.service import run_estimator
 
+    local = threading.Event()
+    threading.Thread(target=lambda: (stop.wait(), local.set()), daemon=True).start()
     with zenoh.open(_config(endpoint, lease_s)) as session:
-        run_estimator(session, EstimatorCore(worker, publish_period_s=publish_period_s), stop, batch_s=batch_s)
+        run_estimator(session, EstimatorCore(worker, publish_period_s=publish_period_s), local, batch_s=batch_s)
 
 
 def count_raw(endpoint, lease_s, stop, ready, done, as_worker: bool = False) -> None:

@@ -24,6 +24,8 @@ FIX_REASONS = (
     "command_out_of_range",
     "no_command",
 )
+COMMAND_REASONS = ("bad_command", "command_out_of_range", "command_time_ahead")
+MAX_COMMAND_LEAD_S = 60.0  # a command dated further ahead of the newest fix is garbage
 MAX_SOG_MPS = 30.0
 MAX_RPM = 3000.0  # a command beyond this is garbage, not a fast motor (the Otter saturates ~993)
 CLOCK_RESTART_AFTER = 25  # fixes in a row older than the last: the clock moved back, start over
@@ -104,3 +106,24 @@ def fix_codes(
             t_last[s] = t
             if command_given[i]:
                 commanded[s] = True
+
+
+@numba.njit(cache=True)
+def command_codes(slots, t_s, rpm, rpm_meas, t_last, codes):
+    """Each command's first failing check, 1 + the index of the reason in ``COMMAND_REASONS``
+    (0: accepted): its commanded speeds finite; those and any measured ones (NaN where not
+    measured: a NaN compares false) within MAX_RPM; its time finite and at most
+    MAX_COMMAND_LEAD_S after its vessel's newest fix (``t_last``, NaN before the first: anything
+    goes)."""
+    for i in range(slots.shape[0]):
+        beyond = False
+        for side in range(2):
+            beyond = beyond or abs(rpm[i, side]) > MAX_RPM or abs(rpm_meas[i, side]) > MAX_RPM
+        if not (math.isfinite(rpm[i, 0]) and math.isfinite(rpm[i, 1])):
+            codes[i] = 1
+        elif beyond:
+            codes[i] = 2
+        elif not math.isfinite(t_s[i]) or t_s[i] > t_last[slots[i]] + MAX_COMMAND_LEAD_S:
+            codes[i] = 3
+        else:
+            codes[i] = 0

@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from services.twin.aekf import AekfBank, AekfConfig
-from services.twin.checks import FIX_REASONS, MAX_RPM, fix_codes
+from services.twin.checks import COMMAND_REASONS, FIX_REASONS, command_codes, fix_codes
 from services.twin.columns import Columns
 from services.twin.compiled import contiguous, stack_columns
 from services.twin.current import CurrentConfig, current_columns, to_water_frame
@@ -35,7 +35,6 @@ from services.twin.thrust import SIDES
 
 Status = Literal["warming_up", "ok", "no_excitation", "reset", "hull_out_of_range"]
 
-MAX_COMMAND_LEAD_S = 60.0  # a command dated further ahead of the newest fix is garbage
 # A course held below the COG speed floor is no measurement: the fix adds this variance to the
 # course row (rad^2; an innovation is wrapped into (-pi, pi], so its weight is nil) rather than
 # dropping the row, which would change the program's shape per fix.
@@ -256,18 +255,16 @@ class TwinGroup:
         """Propulsion commands (commanded shaft speeds, (k, 2) rpm) in force from t_s on, with
         the measured shaft speeds where the vessel reports them (``rpm_meas``, NaN where not);
         returns None per accepted row, the counted reason per refused one."""
-        with np.errstate(invalid="ignore"):
-            code = _first_failing(
-                ~np.isfinite(rpm).all(axis=1),
-                (np.abs(rpm).max(axis=1) > MAX_RPM)
-                | (np.zeros(len(slots), bool) if rpm_meas is None else (np.abs(rpm_meas) > MAX_RPM).any(axis=1)),
-                ~np.isfinite(t_s) | (t_s > self.cols.t_last[slots] + MAX_COMMAND_LEAD_S),
-            )
+        k = len(slots)
+        slots, t_s, rpm = contiguous(slots, np.intp), contiguous(t_s), contiguous(rpm)
+        meas = np.full((k, 2), np.nan) if rpm_meas is None else contiguous(rpm_meas)
+        code = np.empty(k, np.int64)
+        command_codes(slots, t_s, rpm, meas, self.cols.t_last, code)
         reasons, _ = self._refuse(slots, code, COMMAND_REASONS, lambda i: f"command ({t_s[i]}, {rpm[i].tolist()})")
-        ok = code == 0
-        set_command(
-            self.shafts, slots[ok], t_s[ok], rpm[ok], self._hull(slots[ok]), None if rpm_meas is None else rpm_meas[ok]
-        )
+        if any(reasons):
+            ok = code == 0
+            slots, t_s, rpm, meas = slots[ok], t_s[ok], rpm[ok], meas[ok]
+        set_command(self.shafts, slots, t_s, rpm, self._hull(slots), meas)
         return reasons
 
     def feed(self, slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs=None, commands=None) -> FedFixes:
@@ -421,9 +418,6 @@ class TwinGroup:
         return loss, np.sqrt(spread_a**2 + spread_r**2), seen  # first-order propagation of theta's 1-sigma
 
 
-COMMAND_REASONS = ("bad_command", "command_out_of_range", "command_time_ahead")
-
-
 @numba.njit(cache=True)
 def _judge_rows(
     slots,
@@ -492,14 +486,6 @@ def _commands(commands, k: int) -> tuple:
     rpm, given, *meas = commands
     measured = meas[0] if meas and meas[0] is not None else np.full((k, 2), np.nan)
     return np.asarray(rpm, dtype=float), np.asarray(given, dtype=bool), np.asarray(measured, dtype=float)
-
-
-def _first_failing(*failed: np.ndarray) -> np.ndarray:
-    """Per row, 1 + the index of the first check that failed, 0 if none did."""
-    code = np.zeros(len(failed[0]), np.int64)
-    for i in range(len(failed) - 1, -1, -1):
-        code[failed[i]] = i + 1
-    return code
 
 
 def _numbers(values) -> bool:
