@@ -13,7 +13,7 @@
   is each side's loss above it.
 """
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -43,8 +43,7 @@ def kinematic_side_losses(theta_a, theta_r, a, r, speed, hull: OtterParams = Ott
     return port, stbd, port_seen, stbd_seen
 
 
-@dataclass(frozen=True, slots=True)
-class LossSplit:
+class LossSplit(NamedTuple):  # not a frozen dataclass: made once an estimate, at a third of its cost
     common: float  # propulsion_efficiency loss (or a column of them)
     port: float  # propeller_loss, one-sided part
     stbd: float
