@@ -11,13 +11,16 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
+import msgspec
 import numpy as np
 import pytest
 
 from services.alerting.rule import AlertTracker, default_rules, judge_estimate
-from services.analysis.batch import merged_calls
+from services.analysis.batch import LogColumns, merged_calls
 from services.analysis.progress import Progress
+from services.logs.records import LogFix
 from services.offline import analyze_logs, log_paths, read_logs
 from services.profile import load_profile
 from services.sim.scenarios import parse_fault, s_turn_path
@@ -230,3 +233,23 @@ def test_changes_is_exactly_where_update_changes_a_tracker():
             assert bool(want) == ((tracker.state, tracker._since) != before), (rule, k, before)
             seen.add((before[0], before[1] is None, bool(want)))
         assert len(seen) >= 7, seen  # every state, changing and not
+
+
+def test_log_columns_are_the_records_fields_none_as_nan():
+    """Records to columns (LogColumns.from_fixes): the usual floats, a command missing (None)
+    and a measured shaft speed on one record only, and records that lack the optional fields."""
+    fix = LogFix(t_s=1.0, lat_deg=63.0, lon_deg=10.0, sog_mps=1.5, cog_deg=90.0, port_rpm_cmd=800.0, stbd_rpm_cmd=700.0)
+    fixes = [
+        fix,
+        msgspec.structs.replace(fix, t_s=2.0, port_rpm_cmd=None, stbd_rpm_cmd=None),
+        msgspec.structs.replace(fix, t_s=3.0, port_rpm_meas=790.0),
+    ]
+    cols = LogColumns.from_fixes(fixes, commands=True)
+    assert cols.t_s.tolist() == [1.0, 2.0, 3.0] and cols.cog_deg.tolist() == [90.0] * 3
+    np.testing.assert_array_equal(cols.rpm, [[800.0, 700.0], [np.nan, np.nan], [800.0, 700.0]])
+    np.testing.assert_array_equal(cols.rpm_meas, [[np.nan, np.nan], [np.nan, np.nan], [790.0, np.nan]])
+    assert LogColumns.from_fixes(fixes[:2], commands=True).rpm_meas is None  # nothing measured
+
+    bare = [SimpleNamespace(t_s=1.0, lat_deg=63.0, lon_deg=10.0, sog_mps=1.5, cog_deg=90.0)]
+    cols = LogColumns.from_fixes(bare, commands=True)
+    assert np.isnan(cols.rpm).all() and cols.rpm_meas is None and cols.lat_deg.tolist() == [63.0]

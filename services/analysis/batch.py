@@ -17,7 +17,9 @@ aggregator judges; an estimate on which no tracker can change goes unjudged:
 ``AlertTracker.first_change``). Nothing here reads or writes files.
 """
 
+import itertools
 import math
+import operator
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -59,21 +61,32 @@ class LogColumns:
         """From records with t_s, lat_deg, lon_deg, sog_mps, cog_deg (and, with ``commands``,
         port/stbd_rpm_cmd, and port/stbd_rpm_meas where they have them)."""
         fixes = list(fixes)
-
-        def columns(*names) -> np.ndarray:  # (n, len(names)), None as NaN
-            try:
-                cols = [[getattr(f, name) for f in fixes] for name in names]
-            except AttributeError:  # records without the optional fields
-                cols = [[getattr(f, name, None) for f in fixes] for name in names]
-            return np.array(cols, dtype=float).reshape(len(names), len(fixes)).T
-
-        fix = columns("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")
+        fix = _floats(_values(fixes, FIX_FIELDS), len(FIX_FIELDS))
         cols = {name: np.ascontiguousarray(fix[:, j]) for j, name in enumerate(FIX_FIELDS)}
         if not commands:
             return cls(**cols)
-        rpm = columns("port_rpm_cmd", "stbd_rpm_cmd")
-        meas = columns("port_rpm_meas", "stbd_rpm_meas")
-        return cls(**cols, rpm=rpm, rpm_meas=meas if np.isfinite(meas).any() else None)
+        rpm = _floats(_values(fixes, ("port_rpm_cmd", "stbd_rpm_cmd")), 2)
+        measured = _values(fixes, ("port_rpm_meas", "stbd_rpm_meas"))
+        meas = _floats(measured, 2) if any(m != (None, None) for m in measured) else None
+        return cls(**cols, rpm=rpm, rpm_meas=meas if meas is not None and np.isfinite(meas).any() else None)
+
+
+def _values(records: list, names: tuple[str, ...]) -> list[tuple]:
+    """Each record's fields ``names`` (two or more), None for a field a record lacks."""
+    try:
+        return list(map(operator.attrgetter(*names), records))  # one C call a record
+    except AttributeError:  # records without the optional fields
+        return [tuple(getattr(r, name, None) for name in names) for r in records]
+
+
+def _floats(values: list[tuple], width: int) -> np.ndarray:
+    """(n, width) floats from n tuples, None as NaN: straight from the flattened values, at a
+    quarter of np.array's cost on tuples, unless a None (which only np.array turns into NaN)."""
+    try:
+        flat = np.fromiter(itertools.chain.from_iterable(values), dtype=float, count=len(values) * width)
+    except TypeError:
+        return np.array(values, dtype=float).reshape(len(values), width)
+    return flat.reshape(len(values), width)
 
 
 def merged_calls(times: list[np.ndarray], step_s: float = STEP_S):
