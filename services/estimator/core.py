@@ -25,6 +25,8 @@ import math
 import operator
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from schemas.codec import DecodeError, decode, decode_finite
 from schemas.keys import BadKey, parse_vessel_key
 from schemas.messages import (
@@ -442,7 +444,7 @@ class EstimatorCore:
         """(vessel, FaultEstimate) for accepted fixes j of ``fed``, given as [(j, vessel)]."""
         if not due:
             return []
-        rows = [j for j, _ in due]
+        rows = np.array([j for j, _ in due], dtype=np.intp)  # indexing by a list converts it each time
         t_s, status, states = fed.t_s[rows].tolist(), fed.status[rows].tolist(), fed.states(rows)
         loss, loss_std, excited, level = (
             a[rows].tolist() for a in (fed.loss, fed.loss_std, fed.side_excited, fed.side_excitation)
