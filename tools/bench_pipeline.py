@@ -33,8 +33,9 @@ a measuring subscriber on fleet/*/fault in this process. Prints one JSON object:
   receiver processes that only count (the denominator); raw_offered_msgs_per_s: what those
   publishers put; ratio_to_raw: processed fixes over the raw fixes per second (each fix travels
   with one command in both); receive_cpu_us_per_message: the CPU (all threads) a message of one
-  receiver taking the paced load through the worker's own subscribers and unpacking and doing
-  nothing else, the floor under worker_cpu_us_per_fix (a fix comes with a command: two messages);
+  receiver taking the paced load through the worker's own subscribers and unpacking, stepping
+  every --batch-ms, and doing nothing else, the floor under worker_cpu_us_per_fix (a fix comes
+  with a command: two messages);
 - load_average {start, end}: os.getloadavg(), what else the machine was running;
 - worker_cpu_s, rss_mb (per worker), rss_per_vessel_kb: resident growth from the idle worker;
   worker_cpu_us_per_fix: the workers' CPU (all their threads, Zenoh's too) per processed fix, so
@@ -133,12 +134,13 @@ def estimate(endpoint, lease_s, worker, publish_period_s, batch_s, stop) -> None
         run_estimator(session, EstimatorCore(worker, publish_period_s=publish_period_s), local, batch_s=batch_s)
 
 
-def count_raw(endpoint, lease_s, stop, ready, done, as_worker: bool = False) -> None:
-    """What a worker receives, counted and dropped: the transport alone. ``as_worker``: through
-    the worker's own subscribers and unpacking (services/estimator/service.py), which is what
-    a worker spends before any logic, polling as often as a worker steps. Reports (messages,
-    first and last arrival wall s, the process's CPU s, Zenoh's threads too, from the first
-    message to the last)."""
+def count_raw(endpoint, lease_s, stop, ready, done, step_s: float | None = None) -> None:
+    """What a worker receives, counted and dropped: the transport alone. With ``step_s``: as a
+    worker stepping every step_s takes it, through its own subscribers and unpacking
+    (services/estimator/service.py), which is what a worker spends before any logic. Reports
+    (messages, first and last arrival wall s, the process's CPU s, Zenoh's threads too, from the
+    first message to the last)."""
+    as_worker = step_s is not None
     with zenoh.open(_config(endpoint, lease_s)) as session:
         if as_worker:
             channels, take = subscribe_vessels(session), samples_of
@@ -157,7 +159,7 @@ def count_raw(endpoint, lease_s, stop, ready, done, as_worker: bool = False) -> 
                 else:
                     got += n
             if as_worker or not n:  # a worker waits a step period between its batches
-                time.sleep(STEP_PERIOD_S if as_worker else 0.001)
+                time.sleep(step_s if as_worker else 0.001)
     done.put((got, first, last, cpu_last - cpu_first))
 
 
@@ -336,13 +338,13 @@ def _wait(predicate, timeout_s: float, poll_s: float = 0.2):
     return predicate()
 
 
-def _raw_receivers(ctx, endpoint, args, names, receivers: int, duration_s: float, unpaced: bool, as_worker: bool):
-    """Receiver processes taking the publishers' load; their count_raw reports and the
-    publishers' (fixes sent, seconds)."""
+def _raw_receivers(ctx, endpoint, args, names, receivers: int, duration_s: float, unpaced: bool, step_s=None):
+    """Receiver processes taking the publishers' load (``count_raw``, ``step_s`` as it takes
+    it); their reports and the publishers' (fixes sent, seconds)."""
     stop, done, procs = ctx.Event(), ctx.Queue(), []
     for _ in range(receivers):
         ready = ctx.Event()
-        p = ctx.Process(target=count_raw, args=(endpoint, args.lease, stop, ready, done, as_worker))
+        p = ctx.Process(target=count_raw, args=(endpoint, args.lease, stop, ready, done, step_s))
         p.start()
         ready.wait(60)
         procs.append(p)
@@ -361,7 +363,7 @@ def measure_raw(ctx, endpoint, args, names) -> tuple[float, float]:
     """Messages per second the receivers take when the publishers put the same encoded
     messages as fast as they can, and the messages per second the publishers put."""
     counts, (sent, seconds) = _raw_receivers(
-        ctx, endpoint, args, names, args.workers, min(args.duration, 5.0), unpaced=True, as_worker=False
+        ctx, endpoint, args, names, args.workers, min(args.duration, 5.0), unpaced=True
     )
     got = sum(c[0] for c in counts)
     spans = [c[2] - c[1] for c in counts if c[1] is not None and c[2] > c[1]]
@@ -370,8 +372,10 @@ def measure_raw(ctx, endpoint, args, names) -> tuple[float, float]:
 
 def measure_receive_cpu(ctx, endpoint, args, names) -> float | None:
     """CPU microseconds a message of one receiver that takes the paced load through the
-    worker's own subscribers and unpacking, and nothing more: the floor of a worker's cost."""
-    counts, _ = _raw_receivers(ctx, endpoint, args, names, 1, min(args.duration, 10.0), unpaced=False, as_worker=True)
+    worker's own subscribers and unpacking, stepping as the workers do (``--batch-ms``), and
+    nothing more: the floor of a worker's cost."""
+    duration_s, step_s = min(args.duration, 10.0), args.batch_ms / 1000.0
+    counts, _ = _raw_receivers(ctx, endpoint, args, names, 1, duration_s, unpaced=False, step_s=step_s)
     got, _, _, cpu_s = counts[0]
     return round(1e6 * cpu_s / got, 2) if got else None
 

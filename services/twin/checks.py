@@ -91,13 +91,9 @@ def fix_codes(
             else:
                 behind[s] = 0
         if code == 0:
-            port, stbd = (rpm[i, 0], rpm[i, 1]) if command_given[i] else (0.0, 0.0)
-            if not (math.isfinite(port) and math.isfinite(stbd)):
-                code = 9
-            elif max(abs(port), abs(stbd)) > MAX_RPM or (
-                command_given[i] and (abs(rpm_meas[i, 0]) > MAX_RPM or abs(rpm_meas[i, 1]) > MAX_RPM)
-            ):
-                code = 10
+            speeds = _speeds_code(rpm, rpm_meas, i) if command_given[i] else 0
+            if speeds:
+                code = 8 + speeds  # bad_command, command_out_of_range
             elif needs_command and not command_given[i] and not commanded[s]:
                 code = 11
         codes[i] = code
@@ -111,19 +107,27 @@ def fix_codes(
 @numba.njit(cache=True)
 def command_codes(slots, t_s, rpm, rpm_meas, t_last, codes):
     """Each command's first failing check, 1 + the index of the reason in ``COMMAND_REASONS``
-    (0: accepted): its commanded speeds finite; those and any measured ones (NaN where not
-    measured: a NaN compares false) within MAX_RPM; its time finite and at most
+    (0: accepted): its shaft speeds (``_speeds_code``); its time finite and at most
     MAX_COMMAND_LEAD_S after its vessel's newest fix (``t_last``, NaN before the first: anything
     goes)."""
     for i in range(slots.shape[0]):
-        beyond = False
-        for side in range(2):
-            beyond = beyond or abs(rpm[i, side]) > MAX_RPM or abs(rpm_meas[i, side]) > MAX_RPM
-        if not (math.isfinite(rpm[i, 0]) and math.isfinite(rpm[i, 1])):
-            codes[i] = 1
-        elif beyond:
-            codes[i] = 2
+        speeds = _speeds_code(rpm, rpm_meas, i)
+        if speeds:
+            codes[i] = speeds
         elif not math.isfinite(t_s[i]) or t_s[i] > t_last[slots[i]] + MAX_COMMAND_LEAD_S:
             codes[i] = 3
         else:
             codes[i] = 0
+
+
+@numba.njit(cache=True, inline="always")
+def _speeds_code(rpm, rpm_meas, i):
+    """Row i's command, as a fix's and a command message's checks both judge it: 1 when a
+    commanded speed is not finite, 2 when it or a measured one (NaN where not measured: a NaN
+    compares false) is beyond MAX_RPM, else 0."""
+    if not (math.isfinite(rpm[i, 0]) and math.isfinite(rpm[i, 1])):
+        return 1
+    for side in range(2):
+        if abs(rpm[i, side]) > MAX_RPM or abs(rpm_meas[i, side]) > MAX_RPM:
+            return 2
+    return 0

@@ -166,10 +166,10 @@ def contiguous(a, dtype=float) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=dtype)
 
 
-def stack_columns(columns, dtype=float) -> np.ndarray:
-    """(k, n), C-contiguous, from n columns of k: np.stack(axis=1) at a quarter of its cost on
-    the few rows of a fleet's step."""
-    out = np.empty((len(columns[0]), len(columns)), dtype)
+def stack_columns(columns) -> np.ndarray:
+    """(k, n) floats, C-contiguous, from n columns of k: np.stack(axis=1) at a quarter of its
+    cost on the few rows of a fleet's step."""
+    out = np.empty((len(columns[0]), len(columns)))
     for j, column in enumerate(columns):
         out[:, j] = column
     return out
