@@ -11,7 +11,7 @@ import pytest
 
 from services.evaluation import metrics
 from services.evaluation.campaign import Cell, FaultSpec, HullPerturbation, RunSpec, VesselSpec
-from services.evaluation.runner import commissioning_config, feed_fleet, run_config
+from services.evaluation.runner import commissioning_config, feed_fleet, plant_params, run_config
 from services.sim.simulator import simulate_fleet
 from services.twin.calibration import calibrate
 
@@ -70,6 +70,16 @@ def test_commissioning_on_survey_lines_learns_quadratic_drag_and_the_speeds_it_r
     hull = calibration.params
     assert "d_uu_ns2pm2" in calibration.surge.fitted and hull.d_uu_ns2pm2 > 5.0  # the plant has 21
     assert hull.u_min_mps < 0.7 and hull.u_max_mps > 1.6
+
+
+def test_commissioning_learns_the_yaw_damping_a_turning_hulls_sway_adds():
+    # the plant's Munk moment (m11 - m22) u v with its sway at the quasi-steady v = -m11 u r / d_v
+    # is a yaw damping of -(m22 - m11) m11 / d_v per U^2 (less with cross-flow drag)
+    calibration, plant = commissioned(), plant_params(VESSEL.hull)
+    quasi_steady = -(plant.m22_kg - plant.hull.m11_kg) * plant.hull.m11_kg / plant.d_v_nspm
+    assert "d_ruu_ns3pm" in calibration.yaw.fitted
+    assert 1.3 * quasi_steady < calibration.params.d_ruu_ns3pm < 0.5 * quasi_steady
+    assert calibration.yaw.r_squared > 0.7  # 0.46 with a yaw damping the same at every speed
 
 
 @pytest.mark.parametrize("case", ["survey-30-port", "slow-30-stbd", "1hz-30-stbd"])

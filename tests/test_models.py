@@ -26,7 +26,8 @@ def test_jacobian_of_the_whole_transition_matches_finite_differences(model):
     x = rng.normal(size=(6, n)) * ([10, 10, 2, 3, 0.3][:n])
     u = rng.normal(size=(6, p)) * (40.0 if model.name == "otter" else 0.5)
     dt = rng.uniform(0.01, 1.0, 6)
-    learned = OtterParams(d_uu_ns2pm2=20.0, surge_bias_n=-6.0)  # the surge row's quadratic drag too
+    # the surge row's quadratic drag, and the yaw damping that grows with the speed, too
+    learned = OtterParams(d_uu_ns2pm2=20.0, surge_bias_n=-6.0, d_ruu_ns3pm=-40.0)
     hull = np.tile(model.params_row(learned) if model.name == "otter" else model.default_params, (6, 1))
     _, F, _ = model.transition(x, u, dt, hull)
 

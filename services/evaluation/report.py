@@ -331,7 +331,8 @@ def _perturbation(c: Commissioned) -> dict:
 def _learned(c: Commissioned) -> dict:
     p = c.hull
     return {
-        name: round(getattr(p, name), 4) for name in ("d_u_nspm", "surge_bias_n", "m33_kgm2", "d_r_nms", "d_rr_nms2")
+        name: round(getattr(p, name), 4)
+        for name in ("d_u_nspm", "d_uu_ns2pm2", "surge_bias_n", "m33_kgm2", "d_r_nms", "d_rr_nms2", "d_ruu_ns3pm")
     }
 
 

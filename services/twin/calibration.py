@@ -2,11 +2,12 @@
 
 On a healthy log with commands, with U = SOG and r = d(course)/dt from local quadratic fits:
     surge:  T_port + T_stbd - m11 U'  =  d_u U + d_uu |U| U - b   (b: surge bias, N)
-    yaw:    l (T_port - T_stbd)       =  m33 r' + d_r r + d_rr |r| r
+    yaw:    l (T_port - T_stbd)       =  m33 r' + d_r r + d_ruu U^2 r + d_rr |r| r
 The thrusts are the twin's own (a book-hull otter Twin run over the log), so the learned hull
 is consistent with what the twin will see. What the log cannot show is kept at the base value
 and said so: a steady speed fits b alone (d_u and b are collinear at one speed), a narrow spread
-of speeds d_u and b, a wide one the quadratic drag too; a log without turns fits no yaw term.
+of speeds d_u and b, a wide one the quadratic drag too; a log without turns fits no yaw term,
+one whose turns are all at one speed no d_ruu (the damping a turning hull's sway adds).
 The speeds the log ran at (its 2nd to 98th percentile) are the hull's learned range: beyond it
 the twin says ``hull_out_of_range`` rather than read an extrapolated drag as a loss. The result
 is frozen: drag is never estimated online beside theta (at constant thrust it is
@@ -61,7 +62,7 @@ class Calibration:
         lines.append(
             f"hull: d_u {p.d_u_nspm:.2f} N s/m, d_uu {p.d_uu_ns2pm2:.2f} N s^2/m^2, "
             f"surge bias {p.surge_bias_n:+.2f} N, m33 {p.m33_kgm2:.2f} kg m^2, d_r {p.d_r_nms:.2f} N m s, "
-            f"d_rr {p.d_rr_nms2:.1f} N m s^2; "
+            f"d_rr {p.d_rr_nms2:.1f} N m s^2, d_ruu {p.d_ruu_ns3pm:.1f} N s^3/m; "
             f"learned at {p.u_min_mps:.2f}-{p.u_max_mps:.2f} m/s"
         )
         return "\n".join(lines)
@@ -153,24 +154,32 @@ def calibrate(fixes, base: OtterParams = OtterParams(), half_window: int = 12) -
     values.update(fit)
     values["u_min_mps"], values["u_max_mps"] = (float(v) for v in np.percentile(speed[ok], [2.0, 98.0]))
 
-    yaw_names = ["m33_kgm2", "d_r_nms", "d_rr_nms2"]
+    yaw_names = ["m33_kgm2", "d_r_nms", "d_rr_nms2", "d_ruu_ns3pm"]
     if rate_std >= MIN_RATE_SPREAD_RADPS:
-        columns = {"m33_kgm2": rate_dot[ok], "d_r_nms": rate[ok], "d_rr_nms2": np.abs(rate[ok]) * rate[ok]}
+        columns = {
+            "m33_kgm2": rate_dot[ok],
+            "d_r_nms": rate[ok],
+            "d_rr_nms2": np.abs(rate[ok]) * rate[ok],
+            "d_ruu_ns3pm": speed[ok] * speed[ok] * rate[ok],
+        }
         target = base.lever_m * thrust_diff[ok]
+        if speed_std < MIN_SPEED_SPREAD_MPS:  # at one speed, d_ruu U^2 is part of d_r
+            target = target - base.d_ruu_ns3pm * columns["d_ruu_ns3pm"]
+            yaw_names.remove("d_ruu_ns3pm")
         fit, yaw = _fit(np.stack([columns[n] for n in yaw_names], axis=1), target, yaw_names)
-        # d_r is effective and may be negative (the Munk moment (m22 - m11) u v of a turning hull
-        # is negative yaw damping); inertia must be positive and the quadratic term dissipative.
+        # d_r and d_ruu may be negative (the Munk moment (m11 - m22) u v of a turning hull, its
+        # sway v ~ u r, is a negative damping growing with U^2); inertia must be positive and the
+        # quadratic term dissipative. d_r is always fitted: the loop ends.
         while fit.get("m33_kgm2", 1.0) <= 0.0 or fit.get("d_rr_nms2", 0.0) < 0.0:
             kept = "m33_kgm2" if fit.get("m33_kgm2", 1.0) <= 0.0 else "d_rr_nms2"
             target = target - getattr(base, kept) * columns[kept]
-            yaw_names = [n for n in yaw_names if n != kept]
-            if not yaw_names:
-                fit, yaw = {}, RowFit([], float("nan"), float("nan"), int(ok.sum()))
-                break
+            yaw_names.remove(kept)
             fit, yaw = _fit(np.stack([columns[n] for n in yaw_names], axis=1), target, yaw_names)
-        kept = [n for n in ("m33_kgm2", "d_r_nms", "d_rr_nms2") if n not in fit]
-        if kept:
-            yaw.note = f"kept at base (fit was not physical): {', '.join(kept)}"
+        kept = [n for n in ("m33_kgm2", "d_rr_nms2") if n not in fit]
+        notes = [f"kept at base (fit was not physical): {', '.join(kept)}"] if kept else []
+        if speed_std < MIN_SPEED_SPREAD_MPS:
+            notes.append(f"turns at one speed (std {speed_std:.3f} < {MIN_SPEED_SPREAD_MPS} m/s): d_ruu kept")
+        yaw.note = "; ".join(notes)
         values.update(fit)
     else:
         yaw = RowFit(

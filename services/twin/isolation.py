@@ -26,7 +26,7 @@ MIN_SIDE_THRUST_N = 5.0  # below this T_true, a ratio of thrusts is noise
 
 def _side_thrusts(a, r, speed, hull: OtterParams):
     surge = hull.m11_kg * a + hull.d_u_nspm * speed + hull.d_uu_ns2pm2 * np.abs(speed) * speed - hull.surge_bias_n
-    yaw = hull.d_r_nms * r + hull.d_rr_nms2 * np.abs(r) * r
+    yaw = (hull.d_r_nms + hull.d_ruu_ns3pm * speed * speed) * r + hull.d_rr_nms2 * np.abs(r) * r
     return allocate(surge, yaw, hull.lever_m)
 
 

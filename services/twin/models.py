@@ -139,9 +139,11 @@ class OtterModel(_Stacked):
     shaft speeds, theta = (port loss, stbd loss). In continuous time
 
         U' = (T_port + T_stbd - d_u U - d_uu |U| U + b) / m11,   psi' = r,
-        r' = (l (T_port - T_stbd) - d_r r - d_rr |r| r) / m33,
+        r' = (l (T_port - T_stbd) - (d_r + d_ruu U^2) r - d_rr |r| r) / m33,
 
-    with b the learned surge bias (0 for the book hull); GNSS measures N, E, U (SOG) and psi (COG).
+    with b the learned surge bias (0 for the book hull) and d_ruu U^2 the yaw damping a turning hull's
+    sway adds (its Munk moment: quasi-steady, the sway follows u r within a second; learned, 0 for
+    the book hull); GNSS measures N, E, U (SOG) and psi (COG).
     Thrust balances drag in steady state, so a weak propeller shows even on a straight line.
 
     Discretised over dt without the step-size limit of Euler (explicit Euler on the quadratic
@@ -151,8 +153,9 @@ class OtterModel(_Stacked):
     with D = d_u + 2 d_uu |U|, E_u = exp(-D dt / m11) and g_u = (1 - E_u) / D,
     U+ = E_u U + g_u (d_uu |U| U + b + T), linear in T as the filter needs. Yaw by Strang
     splitting: half the moment's impulse c = dt l (T_port - T_stbd) / m33, then the exact solution of the damping alone,
-    g(r) = E_r r / (1 + d_rr |r| h) with E_r = exp(-d_r dt / m33) and h = (1 - E_r) / d_r
-    (-> dt / m33 as d_r -> 0; d_r may be negative on a learned hull), then the other half.
+    g(r) = E_r r / (1 + d_rr |r| h) with E_r = exp(-d dt / m33) and h = (1 - E_r) / d for the
+    linear damping at this speed d = d_r + d_ruu U^2 (h -> dt / m33 as d -> 0; d may be negative on
+    a learned hull), then the other half.
     Linear in u as the filter needs: r+ = g(r) + (1 + g'(r)) c / 2. A steady turn then settles
     within 3 % of the continuous equilibrium at 5 Hz and 16 % high at 1 Hz (adding the whole
     impulse after the damping was 17-27 % high at 5 Hz, 2-2.8x at 1 Hz). The course advances
@@ -165,7 +168,10 @@ class OtterModel(_Stacked):
     theta_names = ("port", "stbd")
     n_measured = 4
     angle_states = np.array([False, False, False, True, False])
-    param_names = ("m11_kg", "m33_kgm2", "d_u_nspm", "d_r_nms", "d_rr_nms2", "lever_m", "surge_bias_n", "d_uu_ns2pm2")
+    param_names = (
+        "m11_kg", "m33_kgm2", "d_u_nspm", "d_r_nms", "d_rr_nms2", "lever_m",
+        "surge_bias_n", "d_uu_ns2pm2", "d_ruu_ns3pm",
+    )  # fmt: skip
 
     def __init__(self) -> None:
         self.default_params = self.params_row(OtterParams())
@@ -176,7 +182,7 @@ class OtterModel(_Stacked):
 
     def entries(self, x, u, dt_s, hull, xp):
         north, east, speed, course, rate = x
-        m11, m33, d_u, d_r, d_rr, lever, bias, d_uu = hull
+        m11, m33, d_u, d_r, d_rr, lever, bias, d_uu, d_ruu = hull
         dt_cos, dt_sin = dt_s * xp.cos(course), dt_s * xp.sin(course)
         # surge: E_u and g_u depend on U through D = d_u + 2 d_uu |U| (dD/dU = 2 d_uu sign U),
         # and F_UU takes their slopes: dE_u/dD = -k E_u, dg_u/dD = (k E_u - g_u) / D, k = dt / m11
@@ -192,18 +198,29 @@ class OtterModel(_Stacked):
             + (-k_u * e_u * speed + (k_u * e_u - g_u) / drag_slope * pushed) * d_slope
             + g_u * 2.0 * d_uu * abs(speed)
         )
-        a_r = d_r * dt_s / m33
+        k_r = dt_s / m33
+        d_lin = d_r + d_ruu * speed * speed  # the linear yaw damping at this speed
+        a_r = d_lin * k_r
         e_r = xp.exp(-a_r)
         small = abs(a_r) < 1e-9
-        h_r = xp.where(small, dt_s / m33, -xp.expm1(-a_r) / xp.where(small, 1.0, d_r))
+        h_r = xp.where(small, k_r, -xp.expm1(-a_r) / xp.where(small, 1.0, d_lin))
         denom = 1.0 + d_rr * abs(rate) * h_r
         damped = e_r * rate / denom  # g(r)
         slope = e_r / (denom * denom)  # g'(r)
-        yaw = 0.5 * (1.0 + slope) * dt_s * lever / m33  # the impulse, half before and half after the damping
+        moment = dt_s * lever / m33
+        yaw = 0.5 * (1.0 + slope) * moment  # the impulse, half before and half after the damping
         # B depends on r through g'(r): d(B u)/dr = (dyaw/dr)(u_port - u_stbd), with
         # g''(r) = -2 E_r d_rr h sign(r) / denom^3 (abs has no slope at 0: sign(0) = 0 there)
         sign = xp.where(rate > 0.0, 1.0, xp.where(rate < 0.0, -1.0, 0.0))
-        torque = (-(dt_s * lever / m33) * e_r * d_rr * h_r * sign / (denom * denom * denom)) * (u[0] - u[1])
+        torque = (-moment * e_r * d_rr * h_r * sign / (denom * denom * denom)) * (u[0] - u[1])
+        # g and g' depend on U through d (dd/dU = 2 d_ruu U): dE_r/dd = -k E_r and
+        # dh/dd = (k E_r - h) / d, whose limit -k^2 / 2 + k^3 d / 3 stands in where a_r is tiny
+        tiny = abs(a_r) < 1e-4
+        h_slope = xp.where(tiny, k_r * k_r * (a_r / 3.0 - 0.5), (k_r * e_r - h_r) / xp.where(tiny, 1.0, d_lin))
+        denom_slope = d_rr * abs(rate) * h_slope
+        damped_slope = -(k_r * e_r * rate + damped * denom_slope) / denom
+        yaw_slope = -0.5 * moment * slope * (k_r + 2.0 * denom_slope / denom)
+        rate_by_speed = (damped_slope + yaw_slope * (u[0] - u[1])) * 2.0 * d_ruu * speed
         fx = [
             north + speed * dt_cos,
             east + speed * dt_sin,
@@ -215,8 +232,8 @@ class OtterModel(_Stacked):
             [1.0, 0.0, dt_cos, -speed * dt_sin, 0.0],
             [0.0, 1.0, dt_sin, speed * dt_cos, 0.0],
             [0.0, 0.0, f_uu, 0.0, 0.0],
-            [0.0, 0.0, 0.0, 1.0, 0.5 * dt_s * (1.0 + slope + torque)],
-            [0.0, 0.0, 0.0, 0.0, slope + torque],
+            [0.0, 0.0, 0.5 * dt_s * rate_by_speed, 1.0, 0.5 * dt_s * (1.0 + slope + torque)],
+            [0.0, 0.0, rate_by_speed, 0.0, slope + torque],
         ]
         B = [[0.0, 0.0], [0.0, 0.0], [g_u, g_u], [0.5 * dt_s * yaw, -0.5 * dt_s * yaw], [yaw, -yaw]]
         return fx, F, B

@@ -17,6 +17,10 @@ class OtterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     d_u_nspm: float = 77.55  # linear surge damping, N s/m
     d_r_nms: float = 42.65  # linear yaw damping, N m s
     d_rr_nms2: float = 426.5  # quadratic yaw damping (10 x linear), N m s^2
+    # yaw damping that grows with the speed squared: a turning hull sways, and its Munk moment
+    # (m22 - m11) u v, with the sway v ~ u r, is a damping ~ u^2 r (negative: it destabilises);
+    # learned when the log spans speeds and turns, 0 on the book hull (which has no sway)
+    d_ruu_ns3pm: float = 0.0
     lever_m: float = 0.395  # propeller lever arm from the centre line
     k_fwd: float = 0.01108  # thrust coefficient, N / (rad/s)^2, forward
     k_rev: float = 0.006445  # reverse
@@ -33,7 +37,7 @@ class OtterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be finite and > 0, got {value}")
-        for name in ("d_r_nms", "d_rr_nms2", "surge_bias_n"):
+        for name in ("d_r_nms", "d_rr_nms2", "d_ruu_ns3pm", "surge_bias_n"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be finite")
         if not math.isfinite(self.d_uu_ns2pm2) or self.d_uu_ns2pm2 < 0.0 or self.d_rr_nms2 < 0.0:
