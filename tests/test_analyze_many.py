@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from services.alerting.rule import AlertTracker, default_rules, judge_estimate
-from services.analysis.batch import LogColumns, merged_calls
+from services.analysis.batch import LogColumns
 from services.analysis.progress import Progress
 from services.logs.records import LogFix
 from services.offline import analyze_logs, log_paths, read_logs
@@ -102,20 +102,6 @@ def test_a_log_alone_and_among_three_others_gives_the_same_report(logdir, learn_
     port = next(log.result for log in batch if log.path.name == "a-port.csv")
     assert [a["side"] for a in port.alerts] == ["port"]  # the fault, found in the batch
 
-
-def test_logs_days_apart_still_batch():
-    """The merge is on time since each log's start: two logs three days apart go together,
-    each log's fixes in order, one a call."""
-    t = 1767225600.0 + 0.2 * np.arange(50)
-    calls = list(merged_calls([t, t + DAYS_S, t[:20] + 7.0]))
-    assert len(calls) == 50
-    fed = {0: [], 1: [], 2: []}
-    for logs, k in calls:
-        assert len(set(logs.tolist())) == len(logs)
-        for i, j in zip(logs.tolist(), k.tolist()):
-            fed[i].append(j)
-    assert fed[0] == fed[1] == list(range(50)) and fed[2] == list(range(20))
-    assert len(calls[0][0]) == 3  # the first fixes of all three go in one call
 
 
 def test_a_directory_means_its_log_files_sorted(logdir, tmp_path):

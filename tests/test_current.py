@@ -31,7 +31,7 @@ COLUMNS = ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg", "port_rpm_cmd", "s
 
 def feed_vectors(velocities, rate_hz=5.0, thrust=None, cfg=ON):
     """The current used after each of these ground velocity vectors (k, 2), one fix each, under
-    a steady thrust unless ``thrust`` (k,) is given (the propellers' total, shared equally, no loss)."""
+    a steady thrust unless ``thrust`` (k,) is given (the propellers' total, shared equally)."""
     cols = current_columns()
     out = []
     for k, (v_n, v_e) in enumerate(velocities):
@@ -41,7 +41,7 @@ def feed_vectors(velocities, rate_hz=5.0, thrust=None, cfg=ON):
             *(cols, np.zeros(1, np.intp), t, np.zeros(1), np.zeros(1)),
             np.array([math.hypot(v_n, v_e)]),
             np.array([math.atan2(v_e, v_n)]),
-            *(np.full((1, 2), total / 2.0), np.zeros((1, 2)), cfg, 0.2),
+            *(np.full((1, 2), total / 2.0), cfg, 0.2),
         )
         out.append(current[0])
     return np.array(out)
@@ -68,7 +68,7 @@ def test_a_straight_leg_shows_no_current_and_the_frame_is_the_ground_frame():
     for k in range(600):  # 0.3 m/s of current along a straight leg: nothing a fit can see
         *out, current = to_water_frame(
             *(cols, np.zeros(1, np.intp), np.array([0.2 * k]), np.array([1.0 * k]), np.array([2.0 * k])),
-            *(np.array([1.8]), np.array([0.7]), np.full((1, 2), 60.0), np.zeros((1, 2)), ON, 0.2),
+            *(np.array([1.8]), np.array([0.7]), np.full((1, 2), 60.0), ON, 0.2),
         )
         assert current[0].tolist() == [0.0, 0.0]
         np.testing.assert_allclose([v[0] for v in out], [1.0 * k, 2.0 * k, 1.8, 0.7], atol=1e-12)
@@ -197,7 +197,7 @@ def test_a_gnss_only_twin_fits_no_current():
     for k, (v_n, v_e) in enumerate(weave(300.0, current=np.array(CROSS.north_east_mps))):
         _, _, speed, _, current = to_water_frame(
             *(cols, np.zeros(1, np.intp), np.array([0.2 * k]), np.zeros(1), np.zeros(1)),
-            *(np.array([math.hypot(v_n, v_e)]), np.array([math.atan2(v_e, v_n)]), None, None),
+            *(np.array([math.hypot(v_n, v_e)]), np.array([math.atan2(v_e, v_n)]), None),
             *(ON, 0.2),
         )
         assert current[0].tolist() == [0.0, 0.0] and speed[0] == pytest.approx(math.hypot(v_n, v_e))

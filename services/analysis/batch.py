@@ -3,13 +3,9 @@ feeding that ``propwatch analyze`` (one log or many) and the evaluation campaign
 (``services/evaluation/runner.py``) share.
 
 Each log is a slot of the group with its own hull. The logs go whole, one after the other,
-``CHUNK_FIXES`` fixes a group call (``TwinGroup.feed`` takes a vessel's fixes in row order).
-With the water's current on a vessel takes one fix a call, and ``merged_calls`` is the
-schedule: in steps of ``STEP_S`` of time *relative to each log's own start* (logs whose clocks
-differ by hours or days still batch), every log whose next fix falls in the step goes in one
-group call; a log with two fixes in a step goes again in a second call. Either way each twin
-sees only its own fixes, in order, so what it computes does not depend on the others in the
-batch.
+``CHUNK_FIXES`` fixes a group call (``TwinGroup.feed`` takes a vessel's fixes in row order):
+each twin sees only its own fixes, in order, so what it computes does not depend on the
+others in the batch.
 
 ``run_logs`` feeds the schedule and keeps, per log, the columns of every accepted fix and the
 alert transitions its estimates made (``fault_estimate`` then ``judge_estimate``, as the live
@@ -33,7 +29,6 @@ from services.twin.otter_params import OtterParams
 from services.twin.thrust import SIDES
 from services.twin.twin import CURRENT_NAMES, STATUSES, TwinConfig, TwinGroup
 
-STEP_S = 0.2  # the merge step: the fastest receiver's period
 STATUS_NAMES = np.array(STATUSES)
 CHUNK_FIXES = 4096  # fixes a group call when logs go whole: the call's fixed cost is nothing beside them
 FIX_FIELDS = ("t_s", "lat_deg", "lon_deg", "sog_mps", "cog_deg")
@@ -89,40 +84,6 @@ def _floats(values: list[tuple], width: int) -> np.ndarray:
     return flat.reshape(len(values), width)
 
 
-def merged_calls(times: list[np.ndarray], step_s: float = STEP_S):
-    """The merge schedule: per group call, (logs, k), the logs fed and the index of each one's
-    fix. Each log's fixes go in order; the merge key is the time since the log's first fix
-    (running max, so a clock that steps back, or a non-finite time, only goes in order)."""
-    if len(times) == 1:  # a fleet of one: its fixes in order, one a call
-        one = np.zeros(1, dtype=np.intp)
-        for k in range(len(times[0])):
-            yield one, np.array([k], dtype=np.intp)
-        return
-    lengths = np.array([len(t) for t in times], dtype=np.intp)
-    starts = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]]).astype(np.intp)
-    key = np.full(int(lengths.sum() + len(times)), math.inf)  # a sentinel after each log
-    for t, start, n in zip(times, starts, lengths):
-        if n:
-            t = np.asarray(t, dtype=float)
-            finite = t[np.isfinite(t)]
-            rel = t - (finite[0] if len(finite) else 0.0)
-            key[start : start + n] = np.maximum(np.fmax.accumulate(np.nan_to_num(rel, nan=-math.inf)), 0.0)
-    pos = starts.copy()
-    w = 0.0
-    while True:
-        t_next = key[pos]
-        first = float(t_next.min())
-        if not math.isfinite(first):
-            return
-        if first >= w + step_s:
-            w += step_s * math.floor((first - w) / step_s)
-            if first >= w + step_s:  # rounding: start the step at the fix
-                w = first
-        sel = np.flatnonzero(t_next < w + step_s)
-        yield sel, pos[sel] - starts[sel]
-        pos[sel] += 1
-
-
 @dataclass
 class LogRun:
     """One log's run: per accepted fix (``k``, its index in the log, in feed order) the
@@ -152,11 +113,10 @@ def run_logs(
     vessels: list[str],
     judged_from_s: list[float] | None = None,
     rules=None,
-    step_s: float = STEP_S,
     progress=None,
 ) -> list[LogRun]:
-    """All logs through one TwinGroup of ``config``'s model and tuning, whole (or merged by time,
-    ``merged_calls``, with the current on), each log with its hull; an estimate before its log's
+    """All logs through one TwinGroup of ``config``'s model and tuning, whole, each log with its
+    hull; an estimate before its log's
     ``judged_from_s`` (absolute time; None: all judged) is warming up and excites nothing.
     ``progress(n)`` is told the fixes of each group call."""
     n_logs = len(logs)
@@ -200,11 +160,8 @@ def run_logs(
     name = model.name
     accepted, t_out, status, x, loss, loss_std, side_excited, side_excitation, judged_out = out.values()
     log_of = np.repeat(np.arange(n_logs), lengths)
-    if config.current.enabled:  # one fix a vessel a call (TwinGroup.feed)
-        calls = ((sel, starts[sel] + k) for sel, k in merged_calls([log.t_s for log in logs], step_s))
-    else:
-        calls = ((log_of[pos], pos) for pos in _chunks(total))
-    for sel, pos in calls:
+    for pos in _chunks(total):
+        sel = log_of[pos]
         fed = group.feed(
             slots[sel],
             t_all[pos],

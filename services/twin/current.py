@@ -36,6 +36,7 @@ class CurrentConfig:
     # false alarms they did not raise before.
     enabled: bool = False
     window_s: float = 60.0  # the fit's memory (exponential weights)
+    window_fixes: float = 300.0  # and at least this many fixes: a 1 Hz receiver's memory is longer
     std_max_mps: float = 0.03  # a fit is taken when it pins each component of c this well (1-sigma)
     smooth_s: float = 10.0  # the current used moves towards a taken fit with this time constant
     max_mps: float = 2.0  # a fitted current beyond this is no current but a misfit
@@ -50,7 +51,10 @@ class CurrentConfig:
     explained_min: float = 0.5
 
     def __post_init__(self) -> None:
-        names = ("window_s", "std_max_mps", "smooth_s", "max_mps", "min_samples", "regime_change", "thrust_tau_s")
+        names = (
+            "window_s", "window_fixes", "std_max_mps", "smooth_s", "max_mps", "min_samples", "regime_change",
+            "thrust_tau_s",
+        )  # fmt: skip
         for name in names:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -77,27 +81,37 @@ def current_columns(capacity: int = 1) -> Columns:
 
 
 def to_water_frame(
-    cols: Columns, rows, t_s, north_m, east_m, sog_mps, cog_rad, thrust_n, loss, cfg: CurrentConfig, min_speed_mps
+    cols: Columns, rows, t_s, north_m, east_m, sog_mps, cog_rad, thrust_n, cfg: CurrentConfig, min_speed_mps
 ):
-    """Add one fix to each of ``rows`` (distinct, in time order per row) and return its
-    north_m, east_m, speed_mps and course_rad in the water's frame, and the current used (k, 2).
-    ``thrust_n`` (k, 2): the propellers' thrust over the step the fix ends, and ``loss`` (k, 2)
-    their losses as the twin knows them: what they deliver sets the speed through the water
-    (an autopilot compensating a loss commands more for the same speed). Without the thrust
-    (None: a GNSS-only twin) nothing tells a change of speed from a current, so none is fitted
-    and the frame stays the ground's, as it does when the config is not enabled."""
+    """Add each fix to its row (a row's fixes in time order) and return their north_m, east_m,
+    speed_mps and course_rad in the water's frame, and the current used (k, 2). ``thrust_n``
+    (k, 2): the propellers' commanded thrust over the step the fix ends, whose changes say when
+    the speed through the water changed. Commanded, not what the twin reads they deliver: a
+    weave across the current read as a loss that comes and goes would otherwise move the thrust
+    with the weave and start the window anew, and the fit and the filter would feed each other.
+    Without the thrust (None: a GNSS-only twin) nothing tells a change of speed from a current,
+    so none is fitted and the frame stays the ground's, as it does when the config is not
+    enabled."""
     k = len(rows)
     current = np.zeros((k, 2))
     if not cfg.enabled:
         return north_m, east_m, sog_mps, cog_rad, current
-    delivered = np.full(k, np.nan) if thrust_n is None else ((1.0 - loss) * thrust_n).sum(axis=1)
+    thrust = np.full(k, np.nan) if thrust_n is None else thrust_n.sum(axis=1)
     out = np.empty((k, 4))
-    limits = (cfg.window_s, cfg.std_max_mps, cfg.smooth_s, cfg.max_mps, cfg.min_samples, float(min_speed_mps))
+    limits = (
+        cfg.window_s,
+        cfg.window_fixes,
+        cfg.std_max_mps,
+        cfg.smooth_s,
+        cfg.max_mps,
+        cfg.min_samples,
+        float(min_speed_mps),
+    )
     regime = (cfg.regime_change, cfg.thrust_tau_s, cfg.explained_min)
     _update_rows(
         *(cols.sums, cols.t, cols.thrust, cols.thrust_ref, cols.current, cols.drift),
         contiguous(rows, np.intp),
-        *(contiguous(v) for v in (t_s, north_m, east_m, sog_mps, cog_rad, delivered)),
+        *(contiguous(v) for v in (t_s, north_m, east_m, sog_mps, cog_rad, thrust)),
         *limits,
         *regime,
         *(out, current),
@@ -121,6 +135,7 @@ def _update_rows(
     cog,
     thrust,
     window_s,
+    window_fixes,
     std_max,
     smooth_s,
     max_mps,
@@ -143,7 +158,7 @@ def _update_rows(
         else:
             drift[row, 0] += current[row, 0] * dt
             drift[row, 1] += current[row, 1] * dt
-            s *= math.exp(-dt / window_s)  # the window ages
+            s *= math.exp(-min(dt / window_s, 1.0 / window_fixes))  # the window ages
         t[row] = t_s[i]
         if math.isfinite(thrust[i]):  # a new speed through the water: a new window
             if dt > 0.0 and math.isfinite(thrust_mean[row]):

@@ -179,7 +179,7 @@ def group_key(config: TwinConfig) -> TwinConfig:
 class TwinGroup:
     """The twins of vessels sharing a model and tuning (``group_key``), in the slots of one
     ``AekfBank``; ``feed`` and ``command`` take their rows in order, a slot as often as it has
-    fixes (one fix a slot a call with the water's current on)."""
+    fixes."""
 
     def __init__(self, config: TwinConfig, capacity: int = 64) -> None:
         self.config = group_key(config)
@@ -270,8 +270,7 @@ class TwinGroup:
     def feed(self, slots, t_s, lat_deg, lon_deg, sog_mps, cog_deg, inputs=None, commands=None) -> FedFixes:
         """Fixes (receiver time, WGS-84 position, speed and course over ground), a row each,
         taken in row order: a vessel may have several, each after its last (a whole log in one
-        call), except with the water's current on, whose fit takes the losses the vessel's last
-        step left (one fix a vessel a call then). ``inputs`` = (values (k, 2), given (k,))
+        call). ``inputs`` = (values (k, 2), given (k,))
         overrides the kinematic model's GNSS-derived (a, r); ``commands`` = (rpm (k, 2), given
         (k,)[, measured (k, 2)]) is the propulsion command in force from a fix on, with the
         shaft speeds the vessel measured then (NaN where not)."""
@@ -292,12 +291,10 @@ class TwinGroup:
         self._set_origins(s, lat, lon)
         north, east = geodetic_to_ne_m(lat, lon, cols.lat0[s], cols.lon0[s], cols.h0[s], cfg.flat_earth)
         thrust = fix_shafts(self.shafts, s, t, hull, self.otter, restart, tuple(c[ok] for c in commands))
-        if cfg.current.enabled and len(np.unique(s)) < len(s):
-            raise ValueError("with the water's current on, a vessel takes one fix a call")
         # judged in the water's frame: speed and course through the water, positions less the drift
         north, east, speed, course_rad, current = to_water_frame(
             *(self.current, s, t, north, east, sog_mps[ok], np.radians(cog_deg[ok])),
-            *(thrust if self.otter else None, self.bank.theta[s] if self.otter else None),
+            thrust if self.otter else None,
             *(cfg.current, cfg.inputs.min_speed_mps),
         )
         a, r, course, low_speed, started = update_inputs(self.inputs, s, t, speed, course_rad, cfg.inputs, restart)
