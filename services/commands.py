@@ -136,9 +136,9 @@ def add_parsers(sub) -> None:
     )
     est.add_argument(
         "--current",
-        action="store_const",
-        const=True,
-        help="judge each vessel in the water's current found from its turns (default off; docs/design.md 3.1b)",
+        action=argparse.BooleanOptionalAction,
+        help="judge each vessel in the water's current found from its turns (default on; --no-current: in the "
+        "ground's frame; docs/design.md 3.1b)",
     )
     est.set_defaults(run=run_estimator_cmd)
 

@@ -1,5 +1,6 @@
 """``propwatch evaluate``: the seeded Monte Carlo campaign over the simulator (services.evaluation)."""
 
+import argparse
 import json
 import os
 import platform
@@ -25,7 +26,10 @@ def add_parser(sub) -> None:
     ev.add_argument("--out", help="write the JSON report (every run included) to this file")
     ev.add_argument("--plot", help="write delay and estimate against true loss to this PNG (needs matplotlib)")
     ev.add_argument(
-        "--current", action="store_true", help="twins judge in the water's current found from the turns (3.1b)"
+        "--current",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="twins judge in the water's current found from the turns (default; --no-current: in the ground's frame)",
     )
     ev.set_defaults(run=run_evaluate)
 
@@ -52,7 +56,7 @@ def run_evaluate(args, stdout=None, stderr=None) -> int:
         stderr.flush()
 
     wall, cpu = time.perf_counter(), time.process_time()
-    twin = replace(OTTER, current=CurrentConfig(enabled=True)) if args.current else OTTER
+    twin = replace(OTTER, current=CurrentConfig(enabled=args.current))
     commissioned, records = run_campaign(campaign, progress if tty else None, twin)
     if tty:
         stderr.write("\n")

@@ -6,6 +6,7 @@ simulator's options, and every command builds them. The commands import what the
 
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
 import json
@@ -57,7 +58,11 @@ def add_parsers(sub) -> None:
         "--learn", type=float, default=0.0, metavar="S", help="learn the hull from the first S s (declared healthy)"
     )
     ana.add_argument(
-        "--current", action="store_true", help="judge in the water's current found from the turns (docs/design.md 3.1b)"
+        "--current",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="judge in the water's current found from the turns (default; --no-current: in the ground's frame; "
+        "docs/design.md 3.1b)",
     )
     ana.add_argument("--vessel", help="vessel id for the report (default: the file name; a single log only)")
     ana.add_argument("--json", action="store_true", help="print one JSON object per log, one a line (JSON Lines)")

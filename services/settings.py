@@ -49,7 +49,7 @@ class EstimatorSettings(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
     # the estimator's own limits are the defaults: one place says what a vessel may cost
     max_fix_rate: Positive = VesselLimits().fix_rate_hz
     max_command_rate: Positive = VesselLimits().command_rate_hz
-    current: bool = False  # judge each vessel in the water's current found from its turns (docs/design.md 3.1b)
+    current: bool = True  # judge each vessel in the water's current found from its turns (docs/design.md 3.1b)
     step_period: Seconds = STEP_PERIOD_S  # wall seconds between steps: longer, less CPU a fix, more latency
 
 

@@ -103,7 +103,6 @@ def test_a_log_alone_and_among_three_others_gives_the_same_report(logdir, learn_
     assert [a["side"] for a in port.alerts] == ["port"]  # the fault, found in the batch
 
 
-
 def test_a_directory_means_its_log_files_sorted(logdir, tmp_path):
     assert [p.name for p in log_paths([logdir])] == ["a-port.csv", "b-later.csv", "c-stbd.csv", "d-gnss.csv"]
     assert [p.name for p in log_paths([logdir / "c-stbd.csv", logdir])][:2] == ["c-stbd.csv", "a-port.csv"]

@@ -161,11 +161,11 @@ def test_a_vessel_weaving_across_a_current_finds_it_in_a_moderate_sea():
 
 
 def test_judged_in_the_water_the_weave_across_a_current_reads_nearer_healthy():
-    # in the ground's frame (the default) the twin reads the weave as both propellers gaining and
+    # in the ground's frame (--no-current) the twin reads the weave as both propellers gaining and
     # losing thrust with it; in the water's frame, once the current is found, much less so
     # (measured: rms 0.07 against 0.24, at most 0.17 against 0.40)
     t, _, theta = sail("weave-across")
-    _, _, blind = sail("weave-across", TwinConfig(model="otter"))
+    _, _, blind = sail("weave-across", TwinConfig(model="otter", current=CurrentConfig(enabled=False)))
     late = t > 250.0
 
     def rms(a):
@@ -208,13 +208,13 @@ def test_the_estimator_judges_in_the_water_when_its_settings_say_so(tmp_path, mo
     from services.settings import EstimatorSettings, load_settings
 
     config = tmp_path / "propwatch.toml"
-    config.write_text("[estimator]\ncurrent = true\n")
+    config.write_text("[estimator]\ncurrent = false\n")
     monkeypatch.delenv("PROPWATCH_CURRENT", raising=False)
-    assert load_settings(EstimatorSettings, "estimator").current is False  # off by default
+    assert load_settings(EstimatorSettings, "estimator").current is True  # on by default
+    assert load_settings(EstimatorSettings, "estimator", str(config)).current is False
+    monkeypatch.setenv("PROPWATCH_CURRENT", "yes")
     settings = load_settings(EstimatorSettings, "estimator", str(config))
-    assert settings.current is True
-    monkeypatch.setenv("PROPWATCH_CURRENT", "no")
-    assert load_settings(EstimatorSettings, "estimator", str(config)).current is False  # env over TOML
+    assert settings.current is True  # env over TOML
     core = EstimatorCore("w1", current=CurrentConfig(enabled=settings.current))
     command = PropulsionCommand(t_s=0.0, port_rpm_cmd=690.0, stbd_rpm_cmd=690.0)
     ingest_command(core, "fleet/v1/propulsion", encode(command, JSON), JSON, 0.0)
@@ -226,9 +226,9 @@ def test_the_estimator_judges_in_the_water_when_its_settings_say_so(tmp_path, mo
     assert fault.state["current_north_mps"] == 0.0 and fault.state["current_east_mps"] == 0.0  # a straight leg
 
 
-def test_analyze_judges_a_log_in_the_water_when_told(tmp_path, capsys):
-    # `propwatch analyze --current` on the weave's log (as CSV with its commands): the trace's
-    # estimates carry the current found, the default keeps the ground's frame
+def test_analyze_judges_a_log_in_the_water_unless_told_not_to(tmp_path, capsys):
+    # `propwatch analyze` on the weave's log (as CSV with its commands): the trace's estimates
+    # carry the current found; `--no-current` keeps the ground's frame
     from services import cli
 
     log = logs()["weave-across"]
@@ -236,11 +236,11 @@ def test_analyze_judges_a_log_in_the_water_when_told(tmp_path, capsys):
     rows = zip(*(log[c].tolist() for c in COLUMNS))
     path.write_text(",".join(COLUMNS) + "\n" + "".join(",".join(repr(v) for v in row) + "\n" for row in rows))
     finals = {}
-    for flags in ([], ["--current"]):
+    for flags in (["--no-current"], []):
         trace = tmp_path / f"trace{len(flags)}.csv"
         assert cli.main(["analyze", str(path), "--model", "otter", "--trace", str(trace), *flags]) == 0
         header, *lines = trace.read_text().splitlines()
-        finals[bool(flags)] = dict(zip(header.split(","), lines[-1].split(",")))
+        finals[not flags] = dict(zip(header.split(","), lines[-1].split(",")))
     capsys.readouterr()
     assert float(finals[False]["current_north_mps"]) == float(finals[False]["current_east_mps"]) == 0.0
     found = float(finals[True]["current_north_mps"]), float(finals[True]["current_east_mps"])

@@ -30,11 +30,11 @@ from services.twin.compiled import contiguous
 
 @dataclass(frozen=True, slots=True)
 class CurrentConfig:
-    # Off by default: in the seeded campaign (docs/evaluation.md) it cut the false alarms of
-    # S-turns across a current by a third to three quarters, but a survey turn, where the hull
-    # slows as it turns, fits as a circle off centre: survey lines in still water then raised
-    # false alarms they did not raise before.
-    enabled: bool = False
+    # On by default: in the seeded campaign (docs/evaluation.md) it cut the healthy runs' false
+    # propeller alerts in a moderate sea from 18 to 7 and their efficiency alerts from 120 to
+    # 28, and left straight legs as they were (a survey turn, where the hull slows as it turns,
+    # still fits as a circle somewhat off centre: a few efficiency alerts in still water).
+    enabled: bool = True
     window_s: float = 60.0  # the fit's memory (exponential weights)
     window_fixes: float = 300.0  # and at least this many fixes: a 1 Hz receiver's memory is longer
     std_max_mps: float = 0.03  # a fit is taken when it pins each component of c this well (1-sigma)
