@@ -289,7 +289,7 @@ def read_logs(paths, profile: VesselProfile, vessel: str | None = None) -> list[
 
 
 def analyze_logs(
-    logs: list[LogAnalysis], model: str, hull: OtterParams, learn_s: float, progress=None, current: bool = False
+    logs: list[LogAnalysis], model: str, hull: OtterParams, learn_s: float, progress=None, current: bool = True
 ) -> None:
     """The logs read as one batched fleet (``analyze_many``): each one's result, or its error;
     ``current``: judged in the water's current found from the turns."""

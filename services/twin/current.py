@@ -284,20 +284,32 @@ def _fit(s, std_max, max_mps, min_n, min_speed, explained_min):
     uxx = (mxx + dx * dx) / radius2
     uyy = (myy + dy * dy) / radius2
     uxy = (mxy + dx * dy) / radius2
-    info = np.array([[uxx, uxy, dx / radius], [uxy, uyy, dy / radius], [dx / radius, dy / radius, 1.0]]) * n
-    low = np.zeros((3, 3))
-    for j in range(3):
-        d = info[j, j] - np.sum(low[j, :j] ** 2)
-        if not d > 1e-12 * max(info[j, j], 1.0):
-            return False, 0.0, 0.0
-        low[j, j] = math.sqrt(d)
-        for i in range(j + 1, 3):
-            low[i, j] = (info[i, j] - np.sum(low[i, :j] * low[j, :j])) / low[j, j]
-    for j in range(2):
-        unit = np.zeros(3)
-        unit[j] = 1.0
-        if var_r * _solve(low, unit)[j] > std_max * std_max:
-            return False, 0.0, 0.0
+    # each component's variance is var_r times the diagonal of the information's inverse, from
+    # its Cholesky factor L (inverse diagonal = column sums of squares of L^-1), written out for
+    # 3 x 3: a pivot that is not clearly positive is an arc that pins nothing
+    ax, ay = dx / radius, dy / radius
+    a00, a10, a11, a20, a21, a22 = n * uxx, n * uxy, n * uyy, n * ax, n * ay, n
+    if not a00 > 1e-12 * max(a00, 1.0):
+        return False, 0.0, 0.0
+    l00 = math.sqrt(a00)
+    l10, l20 = a10 / l00, a20 / l00
+    d = a11 - l10 * l10
+    if not d > 1e-12 * max(a11, 1.0):
+        return False, 0.0, 0.0
+    l11 = math.sqrt(d)
+    l21 = (a21 - l20 * l10) / l11
+    d = a22 - l20 * l20 - l21 * l21
+    if not d > 1e-12 * max(a22, 1.0):
+        return False, 0.0, 0.0
+    l22 = math.sqrt(d)
+    m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+    m10 = -l10 * m00 * m11
+    m21 = -l21 * m11 * m22
+    m20 = -(l20 * m00 + l21 * m10) * m22
+    if var_r * (m00 * m00 + m10 * m10 + m20 * m20) > std_max * std_max:
+        return False, 0.0, 0.0
+    if var_r * (m11 * m11 + m21 * m21) > std_max * std_max:
+        return False, 0.0, 0.0
     # plausible: the vessel outruns the current (it could not hold a course otherwise), and the
     # current explains the window's speeds better than one speed whatever the heading does
     if c_n * c_n + c_e * c_e > min(max_mps * max_mps, radius2):
@@ -305,16 +317,3 @@ def _fit(s, std_max, max_mps, min_n, min_speed, explained_min):
     if residual > (1.0 - explained_min) * (ezz - ez * ez):
         return False, 0.0, 0.0
     return True, c_n, c_e
-
-
-@numba.njit(cache=True)
-def _solve(low, b):
-    """x of (L L') x = b."""
-    n = b.shape[0]
-    y = np.empty(n)
-    for j in range(n):
-        y[j] = (b[j] - np.sum(low[j, :j] * y[:j])) / low[j, j]
-    x = np.empty(n)
-    for j in range(n - 1, -1, -1):
-        x[j] = (y[j] - np.sum(low[j + 1 :, j] * x[j + 1 :])) / low[j, j]
-    return x
