@@ -17,8 +17,9 @@ AlertKind = Literal[
 ]
 AlertLevel = Literal["warning", "critical"]
 AlertState = Literal["pending", "firing", "resolved", "stale"]
-# hull_out_of_range: beyond the speeds the hull was learned at, the common loss is not judged
-EstimatorStatus = Literal["warming_up", "ok", "no_excitation", "reset", "hull_out_of_range"]
+# hull_out_of_range: beyond the speeds the hull was learned at, the common loss is not judged;
+# current_unknown: turning through a current the twin has not yet pinned, nor is it then
+EstimatorStatus = Literal["warming_up", "ok", "no_excitation", "reset", "hull_out_of_range", "current_unknown"]
 HullSource = Literal["book", "file", "learning", "learned"]
 # Integers a vessel sends are bounded: JSON carries any integer, and one past 64 bits that a
 # vessel sent (or a lost_by_seq summed from its seq gaps) would make the estimator's MessagePack

@@ -62,7 +62,7 @@ METRIC_NAMES: dict[str, list[str]] = {
 }
 
 # learning: the hull, nothing judged
-TWIN_STATUSES = ("warming_up", "ok", "no_excitation", "reset", "hull_out_of_range", "learning")
+TWIN_STATUSES = ("warming_up", "ok", "no_excitation", "reset", "hull_out_of_range", "current_unknown", "learning")
 ALERT_STATES = ("pending", "firing", "stale")  # the active ones
 # a step is a few ms of samples (STEP_PERIOD_S) and the twin's work on them: 0.5 ms to 2.5 s
 STEP_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)

@@ -65,9 +65,11 @@ def test_a_loss_on_both_sides_is_efficiency_not_a_propeller(journal):
     }
 
 
-def test_beyond_the_hulls_learned_speeds_a_common_loss_is_not_judged_a_one_sided_one_is(journal):
-    # out there a drag mismatch reads as a loss on both sides: only the one-sided part is judged
-    out = feed(AggregatorCore(journal), [(0.45, 0.2)] * 12, status="hull_out_of_range")
+@pytest.mark.parametrize("status", ["hull_out_of_range", "current_unknown"])
+def test_beyond_the_hulls_learned_speeds_a_common_loss_is_not_judged_a_one_sided_one_is(journal, status):
+    # out there a drag mismatch reads as a loss on both sides, and a weave through a current the
+    # twin has not found yet moves both: only the one-sided part is judged
+    out = feed(AggregatorCore(journal), [(0.45, 0.2)] * 12, status=status)
     assert {(a.kind, a.side, a.level, a.state) for a in out} == {
         ("propeller_loss", "port", "warning", "pending"),
         ("propeller_loss", "port", "warning", "firing"),

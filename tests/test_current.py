@@ -20,7 +20,7 @@ from services.sim.simulator import SimConfig, simulate_fleet
 from services.twin.current import CurrentConfig, current_columns, to_water_frame
 from services.twin.models import MODELS
 from services.twin.otter_params import OtterParams
-from services.twin.twin import TwinConfig
+from services.twin.twin import STATUSES, TwinConfig
 from tests.cores import ingest_command, ingest_fix
 
 CROSS = Current(0.3, 135.0)  # square to the 45-degree base course
@@ -37,7 +37,7 @@ def feed_vectors(velocities, rate_hz=5.0, thrust=None, cfg=ON):
     for k, (v_n, v_e) in enumerate(velocities):
         t = np.array([k / rate_hz])
         total = 100.0 if thrust is None else thrust[k]
-        *_, current = to_water_frame(
+        *_, current, _ = to_water_frame(
             *(cols, np.zeros(1, np.intp), t, np.zeros(1), np.zeros(1)),
             np.array([math.hypot(v_n, v_e)]),
             np.array([math.atan2(v_e, v_n)]),
@@ -66,7 +66,7 @@ def test_a_weave_at_one_speed_through_a_current_gives_the_current():
 def test_a_straight_leg_shows_no_current_and_the_frame_is_the_ground_frame():
     cols = current_columns()
     for k in range(600):  # 0.3 m/s of current along a straight leg: nothing a fit can see
-        *out, current = to_water_frame(
+        *out, current, _ = to_water_frame(
             *(cols, np.zeros(1, np.intp), np.array([0.2 * k]), np.array([1.0 * k]), np.array([2.0 * k])),
             *(np.array([1.8]), np.array([0.7]), np.full((1, 2), 60.0), ON, 0.2),
         )
@@ -136,7 +136,19 @@ def logs() -> dict:
 
 def sail(name: str, config: TwinConfig = OTTER_IN_WATER):
     """(t from the start, current (k, 2), theta (k, 2)) of a twin fed the voyage."""
-    return sailed(config)[name]
+    return sailed(config)[name][:3]
+
+
+def test_until_its_turns_pin_the_current_a_weaving_twin_does_not_judge_the_common_loss():
+    # the weave through a current not yet found moves both losses with it: current_unknown (the
+    # aggregator's rule then judges no propulsion_efficiency; the one-sided parts still count)
+    t, current, _, status = sailed(OTTER_IN_WATER)["weave-across"]
+    found = t[np.flatnonzero(np.abs(current).max(axis=1) > 0.0)[0]]  # measured 86 s
+    unknown = t[status == "current_unknown"]
+    assert 0.0 < found - unknown[0] < 60.0 and unknown[-1] < found  # measured from 44 s
+    # a straight leg turns too little for a current to move its estimates: never unknown, the
+    # common loss judged there as everywhere the hull runs straight
+    assert "current_unknown" not in sailed(OTTER_IN_WATER)["straight-along"][3]
 
 
 @functools.cache
@@ -150,7 +162,8 @@ def sailed(config: TwinConfig) -> dict:
     runs = run_logs(config, columns, [OtterParams()] * len(columns), list(VOYAGES))
     n = len(MODELS[config.model]().state_names)  # then the current (LogRun.x)
     return {
-        name: (run.t_s - run.t_s[0], run.x[:, n : n + 2], run.loss) for name, run in zip(VOYAGES, runs, strict=True)
+        name: (run.t_s - run.t_s[0], run.x[:, n : n + 2], run.loss, np.array(STATUSES)[run.status])
+        for name, run in zip(VOYAGES, runs, strict=True)
     }
 
 
@@ -195,7 +208,7 @@ def test_a_gnss_only_twin_fits_no_current():
     # without the thrust nothing tells a change of speed from a current: the frame is the ground's
     cols = current_columns()
     for k, (v_n, v_e) in enumerate(weave(300.0, current=np.array(CROSS.north_east_mps))):
-        _, _, speed, _, current = to_water_frame(
+        _, _, speed, _, current, _ = to_water_frame(
             *(cols, np.zeros(1, np.intp), np.array([0.2 * k]), np.zeros(1), np.zeros(1)),
             *(np.array([math.hypot(v_n, v_e)]), np.array([math.atan2(v_e, v_n)]), None),
             *(ON, 0.2),

@@ -159,7 +159,7 @@ def _awkward_voyage():
 def test_a_log_fed_in_one_call_or_in_chunks_equals_one_fix_a_call(model):
     """TwinGroup.feed takes a vessel's rows in order: a whole log in one call, in chunks, or
     interleaved with another vessel's, gives what one fix a call gives, fix for fix."""
-    from services.twin.twin import TwinConfig, TwinGroup
+    from services.twin.twin import STATUSES, TwinConfig, TwinGroup
 
     cols, rpm = awkward_voyage()
     n = len(cols)
@@ -191,7 +191,9 @@ def test_a_log_fed_in_one_call_or_in_chunks_equals_one_fix_a_call(model):
     alone_group, alone = run([np.array([k]) for k in range(n)])
     want = columns(alone)
     assert want["reason"].count(None) < n - 20 and alone_group.cols.clock_restarts[0] == 1
-    assert alone_group.cols.resets[0] == 0 and (want["status"] == 1).sum() > n // 2
+    # stepped, mostly: ok, or current_unknown while its S-turns have not pinned the current
+    stepped = np.isin(want["status"], [STATUSES.index("ok"), STATUSES.index("current_unknown")])
+    assert alone_group.cols.resets[0] == 0 and stepped.sum() > n // 2
     assert {"non_finite", "repeated_timestamp", "sog_out_of_range", "out_of_order"} <= set(want["reason"])
     cases = {
         "one call": ([np.arange(n)], 1),

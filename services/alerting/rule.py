@@ -51,14 +51,18 @@ def alert_id(vessel: str, kind: str, side: str | None, level: str) -> str:
 
 def rule_input(rule: AlertRule, estimate: FaultEstimate) -> tuple[float, bool]:
     """The (value, judged) a loss rule takes from an estimate: a side's one-sided loss, or the
-    common loss, which needs both sides judged and the hull inside the speeds it was learned at
-    (beyond them a drag mismatch reads as a common loss). On estimates as columns too (any
-    object with FaultEstimate's field names as numpy arrays): then both are arrays."""
+    common loss, which needs both sides judged, the hull inside the speeds it was learned at
+    (beyond them a drag mismatch reads as a common loss) and the water's current known where the
+    vessel turns (a weave through an unknown current moves both losses with it). On estimates
+    as columns too (any object with FaultEstimate's field names as numpy arrays): then both are
+    arrays."""
     if rule.kind == "propeller_loss":
         if rule.side == "port":
             return estimate.port_one_sided, estimate.port_excited
         return estimate.stbd_one_sided, estimate.stbd_excited
-    judged = estimate.port_excited & estimate.stbd_excited & (estimate.status != "hull_out_of_range")
+    status = estimate.status
+    known = (status != "hull_out_of_range") & (status != "current_unknown")
+    judged = estimate.port_excited & estimate.stbd_excited & known
     return estimate.common_loss, judged
 
 

@@ -49,11 +49,15 @@ class CurrentConfig:
     # a current must explain this share of the variance of |v|^2 over the window (against
     # "no current": one speed whatever the heading), or the window shows none
     explained_min: float = 0.5
+    # the spread (std) of the window's velocities, as a share of their mean speed, beyond which
+    # a vessel turns enough for a current it has not yet pinned down to move its estimates:
+    # until a fit pins one (or none), the common loss is not judged (status current_unknown)
+    turning: float = 0.2
 
     def __post_init__(self) -> None:
         names = (
             "window_s", "window_fixes", "std_max_mps", "smooth_s", "max_mps", "min_samples", "regime_change",
-            "thrust_tau_s",
+            "thrust_tau_s", "turning",
         )  # fmt: skip
         for name in names:
             value = getattr(self, name)
@@ -77,6 +81,7 @@ def current_columns(capacity: int = 1) -> Columns:
         thrust_ref=(np.nan, float),  # and where it was when the window started
         current=(0.0, float, 2),
         drift=(0.0, float, 2),
+        settled=(False, bool),  # a fit has pinned the current (or its absence) since the fit (re)started
     )
 
 
@@ -93,9 +98,9 @@ def to_water_frame(
     so none is fitted and the frame stays the ground's, as it does when the config is not
     enabled."""
     k = len(rows)
-    current = np.zeros((k, 2))
+    current, unknown = np.zeros((k, 2)), np.zeros(k, bool)
     if not cfg.enabled:
-        return north_m, east_m, sog_mps, cog_rad, current
+        return north_m, east_m, sog_mps, cog_rad, current, unknown
     thrust = np.full(k, np.nan) if thrust_n is None else thrust_n.sum(axis=1)
     out = np.empty((k, 4))
     limits = (
@@ -107,16 +112,16 @@ def to_water_frame(
         cfg.min_samples,
         float(min_speed_mps),
     )
-    regime = (cfg.regime_change, cfg.thrust_tau_s, cfg.explained_min)
+    regime = (cfg.regime_change, cfg.thrust_tau_s, cfg.explained_min, cfg.turning)
     _update_rows(
-        *(cols.sums, cols.t, cols.thrust, cols.thrust_ref, cols.current, cols.drift),
+        *(cols.sums, cols.t, cols.thrust, cols.thrust_ref, cols.current, cols.drift, cols.settled),
         contiguous(rows, np.intp),
         *(contiguous(v) for v in (t_s, north_m, east_m, sog_mps, cog_rad, thrust)),
         *limits,
         *regime,
-        *(out, current),
+        *(out, current, unknown),
     )
-    return out[:, 0], out[:, 1], out[:, 2], out[:, 3], current
+    return out[:, 0], out[:, 1], out[:, 2], out[:, 3], current, unknown
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -127,6 +132,7 @@ def _update_rows(
     thrust_ref,
     current,
     drift,
+    settled,
     rows,
     t_s,
     north,
@@ -144,8 +150,10 @@ def _update_rows(
     regime_change,
     thrust_tau_s,
     explained_min,
+    turning,
     out,
     current_out,
+    unknown,
 ):
     """to_water_frame's loop: each row's window ages by the time since its last fix and takes the fix."""
     for i in range(rows.shape[0]):
@@ -155,21 +163,26 @@ def _update_rows(
         if not (dt > 0.0 and dt <= 5.0 * window_s):  # first fix, a clock restart or a long gap
             s[:] = 0.0
             dt = 0.0
+            settled[row] = False
+            thrust_mean[row] = math.nan
         else:
             drift[row, 0] += current[row, 0] * dt
             drift[row, 1] += current[row, 1] * dt
             s *= math.exp(-min(dt / window_s, 1.0 / window_fixes))  # the window ages
         t[row] = t_s[i]
-        if math.isfinite(thrust[i]):  # a new speed through the water: a new window
-            if dt > 0.0 and math.isfinite(thrust_mean[row]):
-                thrust_mean[row] += (1.0 - math.exp(-dt / thrust_tau_s)) * (thrust[i] - thrust_mean[row])
+        # the thrust of the step the fix ends: none for a fix that starts a history (whether
+        # its command came with it or before it), whose level the next fix's starts
+        push = thrust[i] if dt > 0.0 else math.nan
+        if math.isfinite(push):  # a new speed through the water: a new window
+            if math.isfinite(thrust_mean[row]):
+                thrust_mean[row] += (1.0 - math.exp(-dt / thrust_tau_s)) * (push - thrust_mean[row])
             else:
-                thrust_mean[row] = thrust_ref[row] = thrust[i]
+                thrust_mean[row] = thrust_ref[row] = push
             if abs(thrust_mean[row] - thrust_ref[row]) > regime_change * max(abs(thrust_ref[row]), 1.0):
                 s[:] = 0.0
                 thrust_ref[row] = thrust_mean[row]
         x, y = sog[i] * math.cos(cog[i]), sog[i] * math.sin(cog[i])
-        if sog[i] >= min_speed and math.isfinite(thrust[i]):  # slower, the receiver's COG is noise
+        if sog[i] >= min_speed and math.isfinite(push):  # slower, the receiver's COG is noise
             z = x * x + y * y
             s[0] += 1.0
             s[1] += x
@@ -181,8 +194,9 @@ def _update_rows(
             s[7] += y * z
             s[8] += z
             s[9] += z * z
-            taken, c_n, c_e = _fit(s, std_max, max_mps, min_n, min_speed, explained_min)
-            if taken and dt > 0.0:
+            pinned, c_n, c_e = _fit(s, std_max, max_mps, min_n, min_speed, explained_min)
+            settled[row] = settled[row] or pinned > 0
+            if pinned == 2 and dt > 0.0:
                 gain = 1.0 - math.exp(-dt / smooth_s)
                 current[row, 0] += gain * (c_n - current[row, 0])
                 current[row, 1] += gain * (c_e - current[row, 1])
@@ -190,20 +204,25 @@ def _update_rows(
         out[i, 0], out[i, 1] = north[i] - drift[row, 0], east[i] - drift[row, 1]
         out[i, 2], out[i, 3] = math.sqrt(w_n * w_n + w_e * w_e), math.atan2(w_e, w_n)
         current_out[i, 0], current_out[i, 1] = current[row, 0], current[row, 1]
+        if not settled[row] and math.isfinite(push) and s[0] > 0.0:
+            mean_n, mean_e = s[1] / s[0], s[2] / s[0]
+            spread = s[3] / s[0] - mean_n * mean_n + s[5] / s[0] - mean_e * mean_e
+            unknown[i] = spread > turning * turning * (mean_n * mean_n + mean_e * mean_e)
 
 
 @numba.njit(cache=True, error_model="numpy")
 def _fit(s, std_max, max_mps, min_n, min_speed, explained_min):
-    """(taken, c_N, c_E): the circle through the window's velocity vectors by Taubin's fit
+    """(pinned, c_N, c_E): the circle through the window's velocity vectors by Taubin's fit
     (G. Taubin, IEEE PAMI 13, 1991: the algebraic fit normalised by its gradient, nearly free
     of the bias the plain algebraic fit has on a short, noisy arc), solved as the smallest root
     of its characteristic polynomial by Newton's method from 0 (N. Chernov's formulation), from
-    the centred moments. Taken when the window holds enough fixes, the hull moves through the
-    water, the fit pins both components of c to std_max (the residual and the arc's geometry:
-    the fit's Fisher information), the current is plausible and explains the speeds."""
+    the centred moments. pinned: 0 when the window pins nothing (too few fixes, the hull not
+    moving through the water, a component of c less sure than std_max from the residual and the
+    arc's geometry, the fit's Fisher information, or an implausible current); 1 when it pins
+    that there is no current (one does not explain the speeds); 2 when it pins one, to take."""
     n = s[0]
     if n < min_n:
-        return False, 0.0, 0.0
+        return 0, 0.0, 0.0
     ex, ey, exx, exy, eyy, exz, eyz, ez, ezz = (
         s[1] / n,
         s[2] / n,
@@ -256,7 +275,7 @@ def _fit(s, std_max, max_mps, min_n, min_speed, explained_min):
     root = max(root, 0.0)
     det = root * root - root * mz + cov_xy
     if not abs(det) > 1e-15:  # one heading (a straight leg): no circle
-        return False, 0.0, 0.0
+        return 0, 0.0, 0.0
     c_n = (mxz * (myy - root) - myz * mxy) / det / 2.0 + ex
     c_e = (myz * (mxx - root) - mxz * mxy) / det / 2.0 + ey
     radius2 = (c_n - ex) ** 2 + (c_e - ey) ** 2 + mz
@@ -277,7 +296,7 @@ def _fit(s, std_max, max_mps, min_n, min_speed, explained_min):
     # geometric: the radial residual's variance is e's over (2 R)^2, and the fit's information
     # on (c, R) is sum [u 1]' [u 1] over the unit vectors u = (v - c) / R: a short arc pins c badly
     if not radius2 > min_speed * min_speed:
-        return False, 0.0, 0.0
+        return 0, 0.0, 0.0
     radius = math.sqrt(radius2)
     var_r = max(residual, 0.0) / (4.0 * radius2)
     dx, dy = ex - c_n, ey - c_e  # means of v - c
@@ -290,30 +309,30 @@ def _fit(s, std_max, max_mps, min_n, min_speed, explained_min):
     ax, ay = dx / radius, dy / radius
     a00, a10, a11, a20, a21, a22 = n * uxx, n * uxy, n * uyy, n * ax, n * ay, n
     if not a00 > 1e-12 * max(a00, 1.0):
-        return False, 0.0, 0.0
+        return 0, 0.0, 0.0
     l00 = math.sqrt(a00)
     l10, l20 = a10 / l00, a20 / l00
     d = a11 - l10 * l10
     if not d > 1e-12 * max(a11, 1.0):
-        return False, 0.0, 0.0
+        return 0, 0.0, 0.0
     l11 = math.sqrt(d)
     l21 = (a21 - l20 * l10) / l11
     d = a22 - l20 * l20 - l21 * l21
     if not d > 1e-12 * max(a22, 1.0):
-        return False, 0.0, 0.0
+        return 0, 0.0, 0.0
     l22 = math.sqrt(d)
     m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
     m10 = -l10 * m00 * m11
     m21 = -l21 * m11 * m22
     m20 = -(l20 * m00 + l21 * m10) * m22
     if var_r * (m00 * m00 + m10 * m10 + m20 * m20) > std_max * std_max:
-        return False, 0.0, 0.0
+        return 0, 0.0, 0.0
     if var_r * (m11 * m11 + m21 * m21) > std_max * std_max:
-        return False, 0.0, 0.0
+        return 0, 0.0, 0.0
     # plausible: the vessel outruns the current (it could not hold a course otherwise), and the
     # current explains the window's speeds better than one speed whatever the heading does
     if c_n * c_n + c_e * c_e > min(max_mps * max_mps, radius2):
-        return False, 0.0, 0.0
+        return 0, 0.0, 0.0
     if residual > (1.0 - explained_min) * (ezz - ez * ez):
-        return False, 0.0, 0.0
-    return True, c_n, c_e
+        return 1, 0.0, 0.0  # pinned: no current
+    return 2, c_n, c_e

@@ -33,7 +33,7 @@ from services.twin.otter_params import OtterParams
 from services.twin.shafts import fix_shafts, set_command, shaft_columns
 from services.twin.thrust import SIDES
 
-Status = Literal["warming_up", "ok", "no_excitation", "reset", "hull_out_of_range"]
+Status = Literal["warming_up", "ok", "no_excitation", "reset", "hull_out_of_range", "current_unknown"]
 
 # A course held below the COG speed floor is no measurement: the fix adds this variance to the
 # course row (rad^2; an innovation is wrapped into (-pi, pi], so its weight is nil) rather than
@@ -109,7 +109,14 @@ class Estimate:
     side_excitation: dict[str, float]  # smoothed excitation per propeller (see Twin.side_excitation)
 
 
-STATUSES: tuple[Status, ...] = ("warming_up", "ok", "no_excitation", "reset", "hull_out_of_range")  # FedFixes codes
+STATUSES: tuple[Status, ...] = (
+    "warming_up",
+    "ok",
+    "no_excitation",
+    "reset",
+    "hull_out_of_range",
+    "current_unknown",
+)  # FedFixes codes; fmt: skip
 HULL_FIELDS = OtterParams.__struct_fields__
 CURRENT_NAMES = ("current_north_mps", "current_east_mps")
 
@@ -292,7 +299,7 @@ class TwinGroup:
         north, east = geodetic_to_ne_m(lat, lon, cols.lat0[s], cols.lon0[s], cols.h0[s], cfg.flat_earth)
         thrust = fix_shafts(self.shafts, s, t, hull, self.otter, restart, tuple(c[ok] for c in commands))
         # judged in the water's frame: speed and course through the water, positions less the drift
-        north, east, speed, course_rad, current = to_water_frame(
+        north, east, speed, course_rad, current, current_unknown = to_water_frame(
             *(self.current, s, t, north, east, sog_mps[ok], np.radians(cog_deg[ok])),
             thrust if self.otter else None,
             *(cfg.current, cfg.inputs.min_speed_mps),
@@ -306,7 +313,8 @@ class TwinGroup:
         r_extra = np.zeros((len(s), self.bank.m))
         r_extra[:, self._course_row] = self._course_extra_var(speed, low_speed)
         y = stack_columns((north, east, speed, course))
-        return self._finish(reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull, current)
+        water = (current, current_unknown)
+        return self._finish(reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull, water)
 
     def _set_origins(self, s, lat_deg, lon_deg) -> None:
         """A vessel without an origin takes its first fix's position."""
@@ -346,9 +354,11 @@ class TwinGroup:
         supplied = saturate(inputs[0], np.array([cfg.a_max_mps2, cfg.r_max_radps]))
         return np.where(inputs[1][:, None], supplied, u)
 
-    def _finish(self, reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull, current) -> FedFixes:
+    def _finish(self, reasons, details, ok, s, t, y, u, dt, r_extra, low_speed, started, hull, water) -> FedFixes:
         """Step the fixes that continue a history, restart the others, and gather every
-        accepted fix's estimate."""
+        accepted fix's estimate; ``water``: the current each was judged in, and whether it is
+        still unknown where it matters (to_water_frame)."""
+        current, current_unknown = water
         bank, cols, cfg = self.bank, self.cols, self.config
         result = bank.step(s, y, u, dt, r_extra, restart=started)
         if result.reset.any():
@@ -360,7 +370,7 @@ class TwinGroup:
             loss, loss_std, seen = self._kinematic_losses(theta, std, u, result.x[:, 2], hull)
         status, judged = np.empty(len(s), np.int64), np.empty(theta.shape, bool)
         _judge_rows(
-            *(s, t, started, result.reset, result.frozen, low_speed, contiguous(y[:, 2])),
+            *(s, t, started, result.reset, result.frozen, low_speed, current_unknown, contiguous(y[:, 2])),
             *(contiguous(hull.u_min_mps), contiguous(hull.u_max_mps), std),
             *(cfg.trust_std, not self.otter, cols.fixes_since_start, cols.t_start, cfg.warmup_fixes, cfg.warmup_s),
             *(status, judged),
@@ -423,6 +433,7 @@ def _judge_rows(
     reset,
     frozen,
     low_speed,
+    current_unknown,
     sog_mps,
     u_min_mps,
     u_max_mps,
@@ -442,7 +453,9 @@ def _judge_rows(
     warming_up on a (re)start and until both warm-up counts are reached; reset when the step
     went non-finite; hull_out_of_range when the measured SOG, as the range was learned on, is
     beyond the hull's speeds (a hull used far outside its range can drive the filter's speed
-    state anywhere: seen, 0.6 m/s in the state at 1.5 m/s SOG); no_excitation when the filter
+    state anywhere: seen, 0.6 m/s in the state at 1.5 m/s SOG); current_unknown when the vessel
+    turns through a current its fit has not yet pinned (the weave moves both losses with it, so
+    the common loss is not judged; services.twin.current); no_excitation when the filter
     froze theta or the course is held; else ok. A stepped fix is judged where theta is pinned
     (std within ``trust_std``): the otter's theta is the propellers'; both sides of the
     kinematic model (``all_sides``) rest on both of its directions, so on all of them (its
@@ -463,11 +476,13 @@ def _judge_rows(
             status[i] = 0
         elif sog_mps[i] < u_min_mps[i] - HULL_SPEED_MARGIN_MPS or sog_mps[i] > u_max_mps[i] + HULL_SPEED_MARGIN_MPS:
             status[i] = 4
+        elif current_unknown[i]:
+            status[i] = 5
         elif frozen[i] or low_speed[i]:
             status[i] = 2
         else:
             status[i] = 1
-        stepped = status[i] == 1 or status[i] == 2 or status[i] == 4
+        stepped = status[i] == 1 or status[i] == 2 or status[i] >= 4
         pinned = True
         for j in range(theta_std.shape[1]):
             pinned = pinned and theta_std[i, j] <= trust_std
