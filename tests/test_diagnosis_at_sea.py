@@ -113,7 +113,4 @@ def test_healthy_survey_lines_at_sea_raise_no_propeller_alert():
     # measures how often: README, "Diagnosis at sea")
     record = outcomes()["healthy-survey"]
     assert not metrics.false_alarms(record.spec.fault, record.transitions)["propeller_loss"], record.transitions
-    # judged in the water, the current a survey turn seems to show (the hull slows in it: docs/
-    # design.md 3.1b) swings both estimates: measured -0.15 and -0.12 over the last minute, where
-    # the ground's frame read within 0.1 (`propwatch evaluate` weighs the two over 628 runs)
-    assert np.all(np.abs(final_loss(record)) < 0.2)
+    assert np.all(np.abs(final_loss(record)) < 0.1)

@@ -46,6 +46,13 @@ class CurrentConfig:
     # starts the window anew
     regime_change: float = 0.3
     thrust_tau_s: float = 10.0
+    # and within the window the speed through the water that the commanded thrust sets by the
+    # hull's surge law (its mean over speed_tau_s: longer than a wave, to which the autopilot
+    # answers with thrust) spread by at most this share of its mean, or the window shows no
+    # current: a survey line's turn, where the hull slows, and a loss the autopilot answers with
+    # more thrust, are no circle about a current
+    speed_spread_max: float = 0.05
+    speed_tau_s: float = 3.0
     # a current must explain this share of the variance of |v|^2 over the window (against
     # "no current": one speed whatever the heading), or the window shows none
     explained_min: float = 0.5
@@ -67,7 +74,8 @@ class CurrentConfig:
             raise ValueError(f"current.explained_min must be in [0, 1), got {self.explained_min}")
 
 
-_SUMS = ("n", "x", "y", "xx", "xy", "yy", "xz", "yz", "z", "zz")  # weighted sums, z = x^2 + y^2
+# weighted sums, z = x^2 + y^2, and of the speed through the water the thrust sets and its square
+_SUMS = ("n", "x", "y", "xx", "xy", "yy", "xz", "yz", "z", "zz", "u", "uu")
 
 
 def current_columns(capacity: int = 1) -> Columns:
@@ -79,15 +87,14 @@ def current_columns(capacity: int = 1) -> Columns:
         t=(np.nan, float),
         thrust=(np.nan, float),  # the thrust's recent mean, N
         thrust_ref=(np.nan, float),  # and where it was when the window started
+        thrust_speed=(np.nan, float),  # its mean over speed_tau_s, N
         current=(0.0, float, 2),
         drift=(0.0, float, 2),
         settled=(False, bool),  # a fit has pinned the current (or its absence) since the fit (re)started
     )
 
 
-def to_water_frame(
-    cols: Columns, rows, t_s, north_m, east_m, sog_mps, cog_rad, thrust_n, cfg: CurrentConfig, min_speed_mps
-):
+def to_water_frame(cols: Columns, rows, t_s, north_m, east_m, sog_mps, cog_rad, thrust_n, hull, cfg, min_speed_mps):
     """Add each fix to its row (a row's fixes in time order) and return their north_m, east_m,
     speed_mps and course_rad in the water's frame, and the current used (k, 2). ``thrust_n``
     (k, 2): the propellers' commanded thrust over the step the fix ends, whose changes say when
@@ -113,12 +120,15 @@ def to_water_frame(
         float(min_speed_mps),
     )
     regime = (cfg.regime_change, cfg.thrust_tau_s, cfg.explained_min, cfg.turning)
+    speed = (cfg.speed_tau_s, cfg.speed_spread_max)
     _update_rows(
-        *(cols.sums, cols.t, cols.thrust, cols.thrust_ref, cols.current, cols.drift, cols.settled),
+        *(cols.sums, cols.t, cols.thrust, cols.thrust_ref, cols.thrust_speed, cols.current, cols.drift, cols.settled),
         contiguous(rows, np.intp),
         *(contiguous(v) for v in (t_s, north_m, east_m, sog_mps, cog_rad, thrust)),
+        *(contiguous(v) for v in (hull.d_u_nspm, hull.d_uu_ns2pm2, hull.surge_bias_n)),
         *limits,
         *regime,
+        *speed,
         *(out, current, unknown),
     )
     return out[:, 0], out[:, 1], out[:, 2], out[:, 3], current, unknown
@@ -130,6 +140,7 @@ def _update_rows(
     t,
     thrust_mean,
     thrust_ref,
+    thrust_speed,
     current,
     drift,
     settled,
@@ -140,6 +151,9 @@ def _update_rows(
     sog,
     cog,
     thrust,
+    d_u,
+    d_uu,
+    bias,
     window_s,
     window_fixes,
     std_max,
@@ -151,6 +165,8 @@ def _update_rows(
     thrust_tau_s,
     explained_min,
     turning,
+    speed_tau_s,
+    speed_spread_max,
     out,
     current_out,
     unknown,
@@ -176,8 +192,9 @@ def _update_rows(
         if math.isfinite(push):  # a new speed through the water: a new window
             if math.isfinite(thrust_mean[row]):
                 thrust_mean[row] += (1.0 - math.exp(-dt / thrust_tau_s)) * (push - thrust_mean[row])
+                thrust_speed[row] += (1.0 - math.exp(-dt / speed_tau_s)) * (push - thrust_speed[row])
             else:
-                thrust_mean[row] = thrust_ref[row] = push
+                thrust_mean[row] = thrust_ref[row] = thrust_speed[row] = push
             if abs(thrust_mean[row] - thrust_ref[row]) > regime_change * max(abs(thrust_ref[row]), 1.0):
                 s[:] = 0.0
                 thrust_ref[row] = thrust_mean[row]
@@ -194,7 +211,13 @@ def _update_rows(
             s[7] += y * z
             s[8] += z
             s[9] += z * z
+            speed = water_speed_mps(thrust_speed[row] + bias[i], d_u[i], d_uu[i])
+            if math.isfinite(speed):
+                s[10] += speed
+                s[11] += speed * speed
             pinned, c_n, c_e = _fit(s, std_max, max_mps, min_n, min_speed, explained_min)
+            if pinned > 1 and s[11] * s[0] - s[10] * s[10] > speed_spread_max * speed_spread_max * s[10] * s[10]:
+                pinned = 1  # the hull's speed changed in the window: no circle about a current
             settled[row] = settled[row] or pinned > 0
             if pinned == 2 and dt > 0.0:
                 gain = 1.0 - math.exp(-dt / smooth_s)
@@ -208,6 +231,16 @@ def _update_rows(
             mean_n, mean_e = s[1] / s[0], s[2] / s[0]
             spread = s[3] / s[0] - mean_n * mean_n + s[5] / s[0] - mean_e * mean_e
             unknown[i] = spread > turning * turning * (mean_n * mean_n + mean_e * mean_e)
+
+
+@numba.njit(cache=True)
+def water_speed_mps(push_n, d_u_nspm, d_uu_ns2pm2):
+    """The speed through the water at which the hull's surge drag balances a push (thrust and
+    surge bias) held: d_u U + d_uu U^2 = push, in the form without cancellation; NaN where
+    nothing pushes the hull ahead."""
+    if not push_n > 0.0:
+        return math.nan
+    return 2.0 * push_n / (d_u_nspm + math.sqrt(d_u_nspm * d_u_nspm + 4.0 * d_uu_ns2pm2 * push_n))
 
 
 @numba.njit(cache=True, error_model="numpy")

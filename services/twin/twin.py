@@ -301,7 +301,7 @@ class TwinGroup:
         # judged in the water's frame: speed and course through the water, positions less the drift
         north, east, speed, course_rad, current, current_unknown = to_water_frame(
             *(self.current, s, t, north, east, sog_mps[ok], np.radians(cog_deg[ok])),
-            thrust if self.otter else None,
+            *(thrust if self.otter else None, hull),
             *(cfg.current, cfg.inputs.min_speed_mps),
         )
         a, r, course, low_speed, started = update_inputs(self.inputs, s, t, speed, course_rad, cfg.inputs, restart)
