@@ -4,14 +4,15 @@ The twin's models move a hull through the water along its course, but GNSS measu
 over the ground: in a current c the ground velocity is v = U h + c, with U the speed through
 the water and h the unit heading. A vessel turning at a steady speed through the water traces
 a circle in velocity space centred on c: |v - c| = U. Taubin's circle fit over an
-exponentially weighted window of the fixes' velocity vectors (``_fit``, from ten running sums a
+exponentially weighted window of the fixes' velocity vectors (``_fit``, from running sums a
 vessel) gives c, and the residuals and the arc's geometry how well it is pinned. The fit needs
-no hull or loss, so it cannot mistake a failing propeller for a current; it needs the heading
-to change at one speed through the water (the thrust only tells it when that speed changed).
-On a straight leg it is not taken and the current is held at what the last turns showed (at
-first 0: no current); where the turns show it, a fit pinned to within ``std_max_mps`` moves the
-current the twin uses towards it. Off by default (``CurrentConfig.enabled``; docs/design.md 3.1b
-says why).
+no loss estimate, so it cannot mistake a failing propeller for a current; it needs the heading
+to change at one speed through the water (the commanded thrust, through the hull's surge law,
+tells it when that speed changed). On a straight leg it is not taken and the current is held at
+what the last turns showed (at first 0: no current); where the turns show it, a fit pinned to
+within ``std_max_mps`` moves the current the twin uses towards it. Until a fit has pinned the
+current, a vessel that turns says so (``current_unknown``): its common loss is not judged. On
+by default (``CurrentConfig.enabled``; docs/design.md 3.1b says why and what it costs).
 
 The twin then judges each fix in the water's frame: velocity v - c (its length and direction
 are the speed and course through the water the models expect) and position less the drift the
@@ -31,9 +32,8 @@ from services.twin.compiled import contiguous
 @dataclass(frozen=True, slots=True)
 class CurrentConfig:
     # On by default: in the seeded campaign (docs/evaluation.md) it cut the healthy runs' false
-    # propeller alerts in a moderate sea from 18 to 7 and their efficiency alerts from 120 to
-    # 28, and left straight legs as they were (a survey turn, where the hull slows as it turns,
-    # still fits as a circle somewhat off centre: a few efficiency alerts in still water).
+    # propeller alerts in a moderate sea from 18 to 4 and their efficiency alerts from 120 to 7,
+    # and left straight legs as they were.
     enabled: bool = True
     window_s: float = 60.0  # the fit's memory (exponential weights)
     window_fixes: float = 300.0  # and at least this many fixes: a 1 Hz receiver's memory is longer
@@ -64,7 +64,7 @@ class CurrentConfig:
     def __post_init__(self) -> None:
         names = (
             "window_s", "window_fixes", "std_max_mps", "smooth_s", "max_mps", "min_samples", "regime_change",
-            "thrust_tau_s", "turning",
+            "thrust_tau_s", "speed_spread_max", "speed_tau_s", "turning",
         )  # fmt: skip
         for name in names:
             value = getattr(self, name)
@@ -96,9 +96,11 @@ def current_columns(capacity: int = 1) -> Columns:
 
 def to_water_frame(cols: Columns, rows, t_s, north_m, east_m, sog_mps, cog_rad, thrust_n, hull, cfg, min_speed_mps):
     """Add each fix to its row (a row's fixes in time order) and return their north_m, east_m,
-    speed_mps and course_rad in the water's frame, and the current used (k, 2). ``thrust_n``
-    (k, 2): the propellers' commanded thrust over the step the fix ends, whose changes say when
-    the speed through the water changed. Commanded, not what the twin reads they deliver: a
+    speed_mps and course_rad in the water's frame, the current used (k, 2) and whether it is
+    still unknown where the vessel turns (k,). ``thrust_n`` (k, 2): the propellers' commanded
+    thrust over the step the fix ends, whose changes, through the surge drag of ``hull``
+    (columns d_u_nspm, d_uu_ns2pm2, surge_bias_n of the rows), say when the speed through the
+    water changed. Commanded, not what the twin reads they deliver: a
     weave across the current read as a loss that comes and goes would otherwise move the thrust
     with the weave and start the window anew, and the fit and the filter would feed each other.
     Without the thrust (None: a GNSS-only twin) nothing tells a change of speed from a current,
