@@ -181,8 +181,8 @@ def test_until_its_turns_pin_the_current_a_weaving_twin_does_not_judge_the_commo
 
 @functools.cache
 def sailed(config: TwinConfig) -> dict:
-    """Every voyage through one TwinGroup of this config, merged by time as ``propwatch analyze``
-    runs many logs (a vessel's estimates are the same alone or in a batch)."""
+    """Every voyage through one TwinGroup of this config, as ``propwatch analyze`` runs many logs
+    (a vessel's estimates are the same alone or in a batch)."""
     columns = [
         LogColumns(*(log[c] for c in COLUMNS[:5]), rpm=np.stack([log["port_rpm_cmd"], log["stbd_rpm_cmd"]], axis=1))
         for log in logs().values()

@@ -2,7 +2,7 @@
 every alert, with the aggregator's rule (``propwatch analyze``).
 
 ``analyze_many`` runs many logs as one batched fleet (``services.analysis.batch``: one
-``TwinGroup`` per model, each log a slot with its own hull, fixes merged by time); ``analyze``
+``TwinGroup`` per model, each log a slot with its own hull, the logs whole); ``analyze``
 is a fleet of one, so a log gives the same report alone or in a batch.
 
 Fixes are any objects with t_s, lat_deg, lon_deg, sog_mps, cog_deg and optional

@@ -7,7 +7,7 @@ Each log is a slot of the group with its own hull. The logs go whole, one after 
 each twin sees only its own fixes, in order, so what it computes does not depend on the
 others in the batch.
 
-``run_logs`` feeds the schedule and keeps, per log, the columns of every accepted fix and the
+``run_logs`` feeds them and keeps, per log, the columns of every accepted fix and the
 alert transitions its estimates made (``fault_estimate`` then ``judge_estimate``, as the live
 aggregator judges; an estimate on which no tracker can change goes unjudged:
 ``AlertTracker.first_change``). Nothing here reads or writes files.
@@ -116,8 +116,8 @@ def run_logs(
     progress=None,
 ) -> list[LogRun]:
     """All logs through one TwinGroup of ``config``'s model and tuning, whole, each log with its
-    hull; an estimate before its log's
-    ``judged_from_s`` (absolute time; None: all judged) is warming up and excites nothing.
+    hull; an estimate before its log's ``judged_from_s`` (absolute time; None: all judged) is
+    warming up and excites nothing.
     ``progress(n)`` is told the fixes of each group call."""
     n_logs = len(logs)
     group = TwinGroup(config, capacity=max(1, n_logs))

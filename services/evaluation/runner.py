@@ -154,7 +154,7 @@ def commission(campaign: Campaign, progress=None) -> list[Commissioned]:
 def feed_fleet(
     runs: list[RunSpec], logs: list[dict], hulls: list[OtterParams], t0_s: list[float], twin: TwinConfig = OTTER
 ) -> list[RunRecord]:
-    """All runs' fixes through one TwinGroup, merged by time (``services.analysis.batch``, as
+    """All runs' fixes through one TwinGroup, each log whole (``services.analysis.batch``, as
     ``propwatch analyze`` runs many logs), each fix with the command the log carries, every
     estimate judged (the hull was learned beforehand, on the commissioning run)."""
     columns = [

@@ -74,8 +74,9 @@ class CurrentConfig:
             raise ValueError(f"current.explained_min must be in [0, 1), got {self.explained_min}")
 
 
-# weighted sums, z = x^2 + y^2, and of the speed through the water the thrust sets and its square
-_SUMS = ("n", "x", "y", "xx", "xy", "yy", "xz", "yz", "z", "zz", "u", "uu")
+# weighted sums, z = x^2 + y^2, and of the speed through the water the thrust sets (the fixes
+# where it sets one: their weight, the speed and its square)
+_SUMS = ("n", "x", "y", "xx", "xy", "yy", "xz", "yz", "z", "zz", "n_u", "u", "uu")
 
 
 def current_columns(capacity: int = 1) -> Columns:
@@ -121,8 +122,8 @@ def to_water_frame(cols: Columns, rows, t_s, north_m, east_m, sog_mps, cog_rad, 
         cfg.min_samples,
         float(min_speed_mps),
     )
-    regime = (cfg.regime_change, cfg.thrust_tau_s, cfg.explained_min, cfg.turning)
-    speed = (cfg.speed_tau_s, cfg.speed_spread_max)
+    regime = (cfg.regime_change, cfg.thrust_tau_s, cfg.explained_min)
+    gates = (cfg.turning, cfg.speed_tau_s, cfg.speed_spread_max)
     _update_rows(
         *(cols.sums, cols.t, cols.thrust, cols.thrust_ref, cols.thrust_speed, cols.current, cols.drift, cols.settled),
         contiguous(rows, np.intp),
@@ -130,7 +131,7 @@ def to_water_frame(cols: Columns, rows, t_s, north_m, east_m, sog_mps, cog_rad, 
         *(contiguous(v) for v in (hull.d_u_nspm, hull.d_uu_ns2pm2, hull.surge_bias_n)),
         *limits,
         *regime,
-        *speed,
+        *gates,
         *(out, current, unknown),
     )
     return out[:, 0], out[:, 1], out[:, 2], out[:, 3], current, unknown
@@ -215,10 +216,11 @@ def _update_rows(
             s[9] += z * z
             speed = water_speed_mps(thrust_speed[row] + bias[i], d_u[i], d_uu[i])
             if math.isfinite(speed):
-                s[10] += speed
-                s[11] += speed * speed
+                s[10] += 1.0
+                s[11] += speed
+                s[12] += speed * speed
             pinned, c_n, c_e = _fit(s, std_max, max_mps, min_n, min_speed, explained_min)
-            if pinned > 1 and s[11] * s[0] - s[10] * s[10] > speed_spread_max * speed_spread_max * s[10] * s[10]:
+            if pinned > 1 and s[12] * s[10] - s[11] * s[11] > speed_spread_max * speed_spread_max * s[11] * s[11]:
                 pinned = 1  # the hull's speed changed in the window: no circle about a current
             settled[row] = settled[row] or pinned > 0
             if pinned == 2 and dt > 0.0:

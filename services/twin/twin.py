@@ -109,14 +109,8 @@ class Estimate:
     side_excitation: dict[str, float]  # smoothed excitation per propeller (see Twin.side_excitation)
 
 
-STATUSES: tuple[Status, ...] = (
-    "warming_up",
-    "ok",
-    "no_excitation",
-    "reset",
-    "hull_out_of_range",
-    "current_unknown",
-)  # FedFixes codes; fmt: skip
+# FedFixes codes
+STATUSES: tuple[Status, ...] = ("warming_up", "ok", "no_excitation", "reset", "hull_out_of_range", "current_unknown")
 HULL_FIELDS = OtterParams.__struct_fields__
 CURRENT_NAMES = ("current_north_mps", "current_east_mps")
 
